@@ -1,0 +1,5 @@
+import sys
+
+from gaft.cli import main
+
+sys.exit(main())

@@ -1,0 +1,1 @@
+"""gaft.priors"""

@@ -1,0 +1,4 @@
+import os
+
+# Tests run on the CPU with deterministic, single-threaded-friendly settings.
+os.environ.setdefault("CUDA_VISIBLE_DEVICES", "")
