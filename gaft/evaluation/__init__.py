@@ -1,0 +1,1 @@
+"""Evaluation: splits, metrics, protocol, statistics, reports."""
