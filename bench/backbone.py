@@ -1,0 +1,85 @@
+"""Backbone throughput on the CPU: fused forward, forward with rollout, and a Stage-1-like training step.
+
+    python bench/backbone.py [--iters 3] [--batch 16] [--backbone dinov2_vits14]
+
+Prints images/s for (a) fused forward under no_grad, (b) forward returning attention plus rollout
+under no_grad, (c) forward + backward through ``lora_qkv_mlp`` with rollout, and last the ratio of
+the time per image of (b) to (a) (target <= 1.25).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+import warnings
+
+import torch
+
+
+def _time(steps, iters: int, warmup: int) -> list[float]:
+    """Median seconds per call of each step; the steps alternate so that load drift hits them alike."""
+    for _ in range(warmup):
+        for step in steps:
+            step()
+    times: list[list[float]] = [[] for _ in steps]
+    for _ in range(iters):
+        for step, record in zip(steps, times):
+            start = time.perf_counter()
+            step()
+            record.append(time.perf_counter() - start)
+    return [sorted(record)[len(record) // 2] for record in times]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--iters", type=int, default=3, help="timed iterations per case (median reported)")
+    parser.add_argument("--warmup", type=int, default=1)
+    parser.add_argument("--batch", type=int, default=16)
+    parser.add_argument("--img-size", type=int, default=224)
+    parser.add_argument("--backbone", default="dinov2_vits14")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    args = parser.parse_args()
+
+    from gaft.backbone import RandomInitWarning, attention_rollout, build_backbone
+    from gaft.registry import ADAPTERS
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RandomInitWarning)
+        model = build_backbone(args.backbone, img_size=args.img_size).eval()
+    x = torch.randn(args.batch, 3, args.img_size, args.img_size, generator=torch.Generator().manual_seed(0))
+    grid, size = model.grid_size, (args.img_size, args.img_size)
+
+    def fused() -> None:
+        with torch.no_grad():
+            model(x)
+
+    def with_rollout() -> None:
+        with torch.no_grad():
+            out = model(x, return_attention=True)
+            attention_rollout(out.attentions, out.num_prefix_tokens, grid, size)
+
+    print(f"{args.backbone}, batch {args.batch}, {args.img_size} px, {torch.get_num_threads()} CPU threads, "
+          f"median of {args.iters} after {args.warmup} warm-up")
+    t_a, t_b = _time([fused, with_rollout], args.iters, args.warmup)
+    print(f"(a) fused forward, no_grad:            {args.batch / t_a:8.2f} images/s  ({t_a:.3f} s/batch)")
+    print(f"(b) forward + rollout, no_grad:        {args.batch / t_b:8.2f} images/s  ({t_b:.3f} s/batch)")
+
+    adapter = ADAPTERS.build("lora_qkv_mlp").inject(model)
+    target = torch.rand(args.batch, *size, generator=torch.Generator().manual_seed(1))
+
+    def train_step() -> None:
+        out = model(x, return_attention=True)
+        _, R = attention_rollout(out.attentions, out.num_prefix_tokens, grid, size)
+        ((R - target) ** 2).mean().backward()
+        for param in adapter.parameters():
+            param.grad = None
+
+    (t_c,) = _time([train_step], args.iters, args.warmup)
+    print(f"(c) lora_qkv_mlp fwd+bwd with rollout: {args.batch / t_c:8.2f} images/s  ({t_c:.3f} s/batch)")
+    print(f"ratio b/a (time per image): {t_b / t_a:.3f}  (target <= 1.25)")
+
+
+if __name__ == "__main__":
+    main()

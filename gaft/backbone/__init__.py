@@ -1,0 +1,151 @@
+"""DINOv2 backbone: ViT module, weight formats, attention rollout (SPEC §5-§6).
+
+``BackboneConfig`` is the config-facing description (``backbone: {name: tiny}``,
+``--model.backbone.weights FILE``); ``build_backbone`` turns a preset name, an optional weights file
+and size overrides into a :class:`VisionTransformer`. Presets are dicts of constructor arguments
+handed to the one builder.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import warnings
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from gaft.backbone.rollout import attention_rollout
+from gaft.backbone.vit import BackboneOutput, VisionTransformer, resize_pos_embed
+from gaft.backbone.weights import (
+    WeightsFormatError,
+    convert_state_dict,
+    detect_format,
+    load_weights,
+    read_weights,
+    resolve_weights_path,
+)
+
+__all__ = [
+    "PRESETS",
+    "BackboneConfig",
+    "BackboneOutput",
+    "RandomInitWarning",
+    "VisionTransformer",
+    "WeightsFormatError",
+    "attention_rollout",
+    "build_backbone",
+    "convert_state_dict",
+    "detect_format",
+    "resize_pos_embed",
+    "weights_sha256",
+]
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "dinov2_vits14": {"patch_size": 14, "embed_dim": 384, "depth": 12, "num_heads": 6},
+    "dinov2_vitb14": {"patch_size": 14, "embed_dim": 768, "depth": 12, "num_heads": 12},
+    "dinov2_vitl14": {"patch_size": 14, "embed_dim": 1024, "depth": 24, "num_heads": 16},
+    # CPU-test size; LayerScale starts at 1 so that random blocks are far from the identity
+    "tiny": {"patch_size": 14, "embed_dim": 32, "depth": 2, "num_heads": 2, "layerscale_init": 1.0},
+}
+
+
+class RandomInitWarning(UserWarning):
+    """The backbone was built without weights."""
+
+
+def build_backbone(
+    name: str = "dinov2_vits14",
+    weights: str | Path | None = None,
+    *,
+    img_size: int = 224,
+    seed: int = 0,
+    device: str | torch.device | None = None,
+    **overrides: Any,
+) -> VisionTransformer:
+    """Build a preset backbone, optionally loading a weights file.
+
+    Args:
+        name: preset (``dinov2_vits14``, ``dinov2_vitb14``, ``dinov2_vitl14``, ``tiny``).
+        weights: weights file or Hugging Face directory (see :mod:`gaft.backbone.weights`); ``None``
+            gives a random initialisation from ``seed`` and a :class:`RandomInitWarning`.
+        img_size: working input size; the position embedding is resized to its grid at load time.
+        device: where to build; ``"meta"`` builds shapes only (for counting parameters).
+        overrides: further :class:`VisionTransformer` arguments (``depth``, ``embed_dim``, ...).
+    """
+    if name not in PRESETS:
+        raise ValueError(f"unknown backbone {name!r}; known backbones: {', '.join(sorted(PRESETS))}")
+    kwargs = {**PRESETS[name], **{k: v for k, v in overrides.items() if v is not None}, "img_size": img_size}
+    meta = device is not None and torch.device(device).type == "meta"
+    if meta and weights is not None:
+        raise ValueError("a meta-device backbone holds no values; build it without weights")
+    loaded = read_weights(weights) if weights is not None else None
+    if loaded is not None and loaded.eps is not None and "eps" not in overrides:
+        kwargs["eps"] = loaded.eps
+    if meta:
+        with torch.device("meta"):
+            return VisionTransformer(**kwargs)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)  # a random backbone is a fixed function of the seed, so its hash names it
+        model = VisionTransformer(**kwargs)
+    if loaded is None:
+        warnings.warn(
+            f"backbone {name!r} built without weights: random initialisation (seed {seed}); results are not "
+            "DINOv2's. Pass a weights file to use DINOv2.",
+            RandomInitWarning,
+            stacklevel=2,
+        )
+    else:
+        load_weights(model, loaded)
+    return model.to(device) if device is not None else model
+
+
+@dataclass
+class BackboneConfig:
+    """Backbone as a config value: preset name, weights file and optional size overrides.
+
+    Args:
+        name: preset name (see ``PRESETS``).
+        weights: path of a weights file or Hugging Face directory; ``None`` = random init.
+        img_size: working input size.
+        depth, embed_dim, num_heads: override the preset's size (``None`` keeps it).
+        seed: seed of the random initialisation (unused with weights).
+    """
+
+    name: str = "dinov2_vits14"
+    weights: str | None = None
+    img_size: int = 224
+    depth: int | None = None
+    embed_dim: int | None = None
+    num_heads: int | None = None
+    seed: int = 0
+
+    def build(self, device: str | torch.device | None = None) -> VisionTransformer:
+        """The backbone this config describes (see :func:`build_backbone`)."""
+        return build_backbone(
+            self.name,
+            self.weights,
+            img_size=self.img_size,
+            seed=self.seed,
+            device=device,
+            depth=self.depth,
+            embed_dim=self.embed_dim,
+            num_heads=self.num_heads,
+        )
+
+    def weights_hash(self) -> str:
+        """Identity of the backbone's values: sha256 of the weights file, or of this config when random."""
+        if self.weights is None:
+            return hashlib.sha256(json.dumps({"random_init": asdict(self)}, sort_keys=True).encode()).hexdigest()
+        return weights_sha256(self.weights)
+
+
+def weights_sha256(path: str | Path) -> str:
+    """sha256 of a weights file (of the tensor file inside a Hugging Face directory)."""
+    digest = hashlib.sha256()
+    with open(resolve_weights_path(path), "rb") as handle:
+        for chunk in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()

@@ -1,0 +1,243 @@
+"""DINOv2 Vision Transformer as a plain ``nn.Module`` (SPEC §5).
+
+Submodule names follow the original DINOv2 release (``cls_token``, ``pos_embed``, ``mask_token``,
+``patch_embed.proj``, ``blocks.N.{norm1,attn.qkv,attn.proj,ls1.gamma,norm2,mlp.fc1,mlp.fc2,ls2.gamma}``,
+``norm``), so a release state dict loads without renaming. The forward runs fused attention
+(``F.scaled_dot_product_attention``) unless the per-block attention probabilities are asked for, in
+which case each block computes its softmax once, uses it for the output and returns its head mean.
+
+VPT-style prompts enter through one hook: an optional ``prompt_provider`` module called before every
+block ``l`` as ``prompt_provider(l, tokens [B, N, D]) -> [B, n, D] | None``. Its tokens replace the
+previous block's prompt tokens right after CLS; ``None`` means no prompts in that block.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+
+@dataclass
+class BackboneOutput:
+    """What the backbone returns.
+
+    Attributes:
+        cls: final-normed CLS token, ``[B, D]``.
+        patches: final-normed patch tokens, ``[B, P, D]`` in row-major grid order.
+        attentions: per block, the head-averaged softmax attention ``[B, N, N]`` (differentiable),
+            or ``None`` when the forward ran without ``return_attention``.
+        num_prefix_tokens: tokens before the first patch (1 CLS + prompt tokens of the last block).
+    """
+
+    cls: Tensor
+    patches: Tensor
+    attentions: list[Tensor] | None
+    num_prefix_tokens: int
+
+
+def resize_pos_embed(pos_embed: Tensor, grid: tuple[int, int], source_grid: tuple[int, int] | None = None) -> Tensor:
+    """Resize a position embedding ``[1, 1 + h*w, D]`` from ``source_grid`` to ``grid`` (bicubic).
+
+    ``source_grid`` defaults to the square grid implied by the entry count. The CLS entry is kept as it
+    is. Interpolation runs in float32 because bicubic resampling in half precision shifts the embeddings.
+    """
+    prefix, patch = pos_embed[:, :1], pos_embed[:, 1:]
+    count, dim = patch.shape[1], patch.shape[2]
+    if source_grid is None:
+        side = math.isqrt(count)
+        if side * side != count:
+            raise ValueError(f"position embedding has {count} patch entries, not a square grid; cannot resize")
+        source_grid = (side, side)
+    grid = (int(grid[0]), int(grid[1]))
+    if tuple(source_grid) == grid:
+        return pos_embed
+    patch = patch.reshape(1, *source_grid, dim).permute(0, 3, 1, 2)  # [1, D, h, w]
+    patch = F.interpolate(patch.float(), size=grid, mode="bicubic", align_corners=False)
+    patch = patch.to(pos_embed.dtype).permute(0, 2, 3, 1).reshape(1, grid[0] * grid[1], dim)
+    return torch.cat([prefix, patch], dim=1)
+
+
+class PatchEmbed(nn.Module):
+    """Non-overlapping patches → tokens with one strided convolution."""
+
+    def __init__(self, patch_size: int, in_chans: int, embed_dim: int) -> None:
+        super().__init__()
+        self.patch_size = patch_size
+        self.proj = nn.Conv2d(in_chans, embed_dim, kernel_size=patch_size, stride=patch_size)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.proj(x).flatten(2).transpose(1, 2)  # [B, P, D]
+
+
+class LayerScale(nn.Module):
+    """Per-channel residual scale (``ls1`` / ``ls2``)."""
+
+    def __init__(self, dim: int, init: float) -> None:
+        super().__init__()
+        self.gamma = nn.Parameter(torch.full((dim,), float(init)))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x * self.gamma
+
+
+class Mlp(nn.Module):
+    def __init__(self, dim: int, hidden: int) -> None:
+        super().__init__()
+        self.fc1 = nn.Linear(dim, hidden)
+        self.act = nn.GELU()
+        self.fc2 = nn.Linear(hidden, dim)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.fc2(self.act(self.fc1(x)))
+
+
+class Attention(nn.Module):
+    """Multi-head self-attention with a fused ``qkv`` projection (q, k, v stacked in that order)."""
+
+    def __init__(self, dim: int, num_heads: int) -> None:
+        super().__init__()
+        if dim % num_heads:
+            raise ValueError(f"embed_dim {dim} is not divisible by num_heads {num_heads}")
+        self.num_heads = num_heads
+        self.scale = (dim // num_heads) ** -0.5
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.proj = nn.Linear(dim, dim)
+
+    def forward(self, x: Tensor, return_attention: bool = False) -> tuple[Tensor, Tensor | None]:
+        B, N, D = x.shape
+        qkv = self.qkv(x).reshape(B, N, 3, self.num_heads, D // self.num_heads).permute(2, 0, 3, 1, 4)
+        q, k, v = qkv.unbind(0)  # each [B, heads, N, hd]
+        if return_attention:
+            # one softmax per block serves both the output and the rollout
+            probs = torch.softmax((q * self.scale) @ k.transpose(-2, -1), dim=-1)  # [B, heads, N, N]
+            out = probs @ v
+            attn = probs.mean(dim=1)  # [B, N, N]
+        else:
+            out = F.scaled_dot_product_attention(q, k, v)
+            attn = None
+        out = out.transpose(1, 2).reshape(B, N, D)
+        return self.proj(out), attn
+
+
+class Block(nn.Module):
+    """Pre-norm transformer block with LayerScale on both residual branches."""
+
+    def __init__(self, dim: int, num_heads: int, mlp_ratio: float, layerscale_init: float, eps: float) -> None:
+        super().__init__()
+        self.norm1 = nn.LayerNorm(dim, eps=eps)
+        self.attn = Attention(dim, num_heads)
+        self.ls1 = LayerScale(dim, layerscale_init)
+        self.norm2 = nn.LayerNorm(dim, eps=eps)
+        self.mlp = Mlp(dim, int(dim * mlp_ratio))
+        self.ls2 = LayerScale(dim, layerscale_init)
+
+    def forward(self, x: Tensor, return_attention: bool = False) -> tuple[Tensor, Tensor | None]:
+        y, attn = self.attn(self.norm1(x), return_attention)
+        x = x + self.ls1(y)
+        x = x + self.ls2(self.mlp(self.norm2(x)))
+        return x, attn
+
+
+class VisionTransformer(nn.Module):
+    """DINOv2 ViT (no register tokens). Defaults are ViT-S/14 at 224 px (16×16 patches, 257 tokens).
+
+    Args:
+        img_size: working input size; the position embedding is stored for this grid.
+        patch_size, embed_dim, depth, num_heads, mlp_ratio: architecture.
+        layerscale_init: initial LayerScale value (DINOv2 trains with 1e-5).
+        eps: LayerNorm epsilon.
+    """
+
+    def __init__(
+        self,
+        img_size: int = 224,
+        patch_size: int = 14,
+        embed_dim: int = 384,
+        depth: int = 12,
+        num_heads: int = 6,
+        mlp_ratio: float = 4.0,
+        layerscale_init: float = 1e-5,
+        eps: float = 1e-6,
+    ) -> None:
+        super().__init__()
+        if img_size % patch_size:
+            raise ValueError(f"img_size {img_size} is not a multiple of patch_size {patch_size}")
+        self.img_size = img_size
+        self.patch_size = patch_size
+        self.embed_dim = embed_dim
+        self.depth = depth
+        self.num_heads = num_heads
+        side = img_size // patch_size
+        self._grid = (side, side)
+
+        self.cls_token = nn.Parameter(torch.zeros(1, 1, embed_dim))
+        self.pos_embed = nn.Parameter(torch.zeros(1, 1 + side * side, embed_dim))
+        self.mask_token = nn.Parameter(torch.zeros(1, embed_dim))  # unused here; kept so release weights load
+        self.patch_embed = PatchEmbed(patch_size, 3, embed_dim)
+        self.blocks = nn.ModuleList(
+            [Block(embed_dim, num_heads, mlp_ratio, layerscale_init, eps) for _ in range(depth)]
+        )
+        self.norm = nn.LayerNorm(embed_dim, eps=eps)
+        self.prompt_provider: nn.Module | None = None
+        self._init_weights()
+
+    def _init_weights(self) -> None:
+        # DINOv2's own initialisation (timm ViT style)
+        nn.init.trunc_normal_(self.pos_embed, std=0.02)
+        nn.init.normal_(self.cls_token, std=1e-6)
+        for module in self.modules():
+            if isinstance(module, nn.Linear):
+                nn.init.trunc_normal_(module.weight, std=0.02)
+                nn.init.zeros_(module.bias)
+
+    @property
+    def grid_size(self) -> tuple[int, int]:
+        """Patch grid (rows, cols) at the working image size."""
+        return self._grid
+
+    @property
+    def num_patches(self) -> int:
+        return self._grid[0] * self._grid[1]
+
+    def prepare_tokens(self, x: Tensor) -> Tensor:
+        """Images ``[B, 3, H, W]`` → CLS + patch tokens with position embedding, ``[B, 1 + P, D]``."""
+        if x.ndim != 4 or x.shape[1] != 3:
+            raise ValueError(f"expected images [B, 3, H, W], got shape {tuple(x.shape)}")
+        H, W = x.shape[-2:]
+        if H % self.patch_size or W % self.patch_size:
+            raise ValueError(f"input {H}x{W} is not a multiple of the patch size {self.patch_size}")
+        grid = (H // self.patch_size, W // self.patch_size)
+        pos = self.pos_embed if grid == self._grid else resize_pos_embed(self.pos_embed, grid, self._grid)
+        patches = self.patch_embed(x)
+        cls = self.cls_token.expand(x.shape[0], -1, -1)
+        return torch.cat([cls, patches], dim=1) + pos
+
+    def forward(self, x: Tensor, return_attention: bool = False) -> BackboneOutput:
+        """Run the backbone on normalised images ``x [B, 3, H, W]``.
+
+        With ``return_attention`` every block returns its head-averaged attention (for rollout);
+        without it the fused attention kernel runs and nothing ``N×N`` is kept.
+        """
+        tokens = self.prepare_tokens(x)  # [B, 1 + P, D]
+        num_prompts = 0
+        attentions: list[Tensor] | None = [] if return_attention else None
+        for index, block in enumerate(self.blocks):
+            if self.prompt_provider is not None:
+                prompts = self.prompt_provider(index, tokens)  # [B, n, D] or None
+                if prompts is not None or num_prompts:
+                    parts = [tokens[:, :1]] + ([prompts] if prompts is not None else [])
+                    tokens = torch.cat([*parts, tokens[:, 1 + num_prompts :]], dim=1)
+                    num_prompts = 0 if prompts is None else prompts.shape[1]
+            tokens, attn = block(tokens, return_attention)
+            if attentions is not None:
+                attentions.append(attn)
+        tokens = self.norm(tokens)
+        prefix = 1 + num_prompts
+        return BackboneOutput(
+            cls=tokens[:, 0], patches=tokens[:, prefix:], attentions=attentions, num_prefix_tokens=prefix
+        )
+
