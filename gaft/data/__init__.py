@@ -1,0 +1,1 @@
+"""Data: readers, the shared preprocessing, augmentation, DataModules, the synthetic benchmark."""

@@ -1,0 +1,420 @@
+"""RGB-D traversal sets (SPEC §2.1): manifest, camera files, depth and RGB reading.
+
+Layout::
+
+    ROOT/manifest.csv    header rgb,depth[,sequence][,camera]; paths relative to ROOT
+    ROOT/camera.json     fx, fy, cx, cy (or row-major 3x3 "K"), width, height, depth_scale[, depth_max]
+    ROOT/...             16-bit PNG depth (metres = value * depth_scale) or .npy float32 metres; 8-bit RGB
+
+Invalid depth (0, NaN, ±inf, negative, ≥ depth_max when set) is returned as 0 in a float32 map.
+Problems that concern the whole set (manifest, camera files) raise at construction; problems of one
+frame (a missing or unreadable file, a size mismatch) raise :class:`FrameError` from :meth:`TraversalSet.frame`,
+whose ``reason`` lets a long run count them instead of stopping.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import tempfile
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from gaft.data.preprocess import Intrinsics
+
+MANIFEST = "manifest.csv"
+DEFAULT_CAMERA = "camera.json"
+MANIFEST_COLUMNS = ("rgb", "depth")
+OPTIONAL_COLUMNS = ("sequence", "camera")
+RGB_SUFFIXES = (".png", ".jpg", ".jpeg")
+DEPTH_SUFFIXES = (".png", ".npy")
+
+
+class DatasetError(ValueError):
+    """A problem with the set as a whole (manifest or camera file); names the file and line or key."""
+
+
+class FrameError(ValueError):
+    """A problem with one frame's files. ``reason`` is a short code used to count failures."""
+
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
+# camera ---------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Camera:
+    """One camera file: intrinsics of the full-size images and how depth is stored."""
+
+    intrinsics: Intrinsics
+    width: int
+    height: int
+    depth_scale: float  # metres per stored unit of a 16-bit depth PNG
+    depth_max: float | None  # depth at or beyond this (metres) is invalid
+    path: str = ""
+
+
+def _number(data: dict, key: str, where: str) -> float:
+    if key not in data:
+        raise DatasetError(f"{where}: missing key {key!r}")
+    value = data[key]
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise DatasetError(f"{where}: key {key!r} must be a finite number, got {value!r}")
+    return float(value)
+
+
+def load_camera(path: str | os.PathLike) -> Camera:
+    """Read and validate a camera file (fx/fy/cx/cy or "K", width, height, depth_scale[, depth_max])."""
+    path = Path(path)
+    where = str(path)
+    if not path.is_file():
+        raise DatasetError(f"camera file {where} does not exist")
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise DatasetError(f"{where}: not a readable JSON file: {exc}") from exc
+    if not isinstance(data, dict):
+        raise DatasetError(f"{where}: expected a JSON object with fx, fy, cx, cy (or K), width, height, depth_scale")
+    if "K" in data:
+        try:
+            K = np.asarray(data["K"], dtype=np.float64)
+        except (TypeError, ValueError):
+            K = np.empty(0)
+        if K.size != 9 or not np.isfinite(K).all():
+            raise DatasetError(f"{where}: key 'K' must be a row-major 3x3 list of 9 numbers, got {data['K']!r}")
+        K = K.reshape(3, 3)
+        if K[0, 1] != 0.0:
+            raise DatasetError(f"{where}: key 'K' has a skew term K[0][1] = {K[0, 1]}; only skew-free pinholes "
+                               "are supported")
+        fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+        names = ("K[0][0] (fx)", "K[1][1] (fy)")
+    else:
+        fx, fy, cx, cy = (_number(data, k, where) for k in ("fx", "fy", "cx", "cy"))
+        names = ("fx", "fy")
+    for name, value in zip(names, (fx, fy)):
+        if not value > 0:
+            raise DatasetError(f"{where}: key {name} must be > 0, got {value}")
+    width, height = _number(data, "width", where), _number(data, "height", where)
+    for name, value in (("width", width), ("height", height)):
+        if value <= 0 or value != int(value):
+            raise DatasetError(f"{where}: key {name!r} must be a positive integer, got {value}")
+    depth_scale = _number(data, "depth_scale", where)
+    if depth_scale <= 0:
+        raise DatasetError(f"{where}: key 'depth_scale' (metres per stored unit) must be > 0, got {depth_scale}")
+    depth_max = data.get("depth_max")
+    if depth_max is not None:
+        depth_max = _number(data, "depth_max", where)
+        if depth_max <= 0:
+            raise DatasetError(f"{where}: key 'depth_max' must be > 0 or null, got {depth_max}")
+    return Camera(Intrinsics(float(fx), float(fy), float(cx), float(cy)), int(width), int(height),
+                  depth_scale, depth_max, where)
+
+
+def write_camera(path: str | os.PathLike, intrinsics: Intrinsics, width: int, height: int,
+                 depth_scale: float = 0.001, depth_max: float | None = None) -> None:
+    """Write a camera file in the format :func:`load_camera` reads (atomically)."""
+    data = {"fx": intrinsics.fx, "fy": intrinsics.fy, "cx": intrinsics.cx, "cy": intrinsics.cy,
+            "width": int(width), "height": int(height), "depth_scale": depth_scale, "depth_max": depth_max}
+    atomic_write_text(path, json.dumps(data, indent=2) + "\n")
+
+
+# files ----------------------------------------------------------------------------------------
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` to a temporary file beside ``path`` and move it into place."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", newline="") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _decode(path: Path, what: str) -> np.ndarray:
+    if not path.is_file():
+        raise FrameError("missing_file", f"{what} file {path} does not exist")
+    try:
+        buffer = np.fromfile(path, dtype=np.uint8)
+    except OSError as exc:
+        raise FrameError("unreadable_file", f"{what} file {path} cannot be read: {exc}") from exc
+    image = cv2.imdecode(buffer, cv2.IMREAD_UNCHANGED) if buffer.size else None
+    if image is None:
+        raise FrameError("unreadable_file", f"{what} file {path} is not a readable image (corrupt or truncated?)")
+    return image
+
+
+def read_depth(path: str | os.PathLike, camera: Camera) -> np.ndarray:
+    """Depth map [H, W] float32 metres, 0 where invalid, from a 16-bit PNG or a float .npy file."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".npy":
+        if not path.is_file():
+            raise FrameError("missing_file", f"depth file {path} does not exist")
+        try:
+            raw = np.load(path, allow_pickle=False)
+        except (OSError, ValueError, EOFError) as exc:
+            raise FrameError("unreadable_file", f"depth file {path} is not a readable .npy array: {exc}") from exc
+        if raw.ndim != 2 or not np.issubdtype(raw.dtype, np.floating):
+            raise FrameError("bad_depth_format", f"depth file {path}: expected a 2-D float array of metres, "
+                                                 f"got dtype {raw.dtype} with shape {raw.shape}")
+        depth = raw.astype(np.float32, copy=True)
+    elif suffix == ".png":
+        raw = _decode(path, "depth")
+        if raw.dtype == np.uint8:
+            raise FrameError("bad_depth_format", f"depth file {path} is an 8-bit image: looks like a "
+                                                 "visualisation, not depth: expected 16-bit")
+        if raw.dtype != np.uint16 or raw.ndim != 2:
+            raise FrameError("bad_depth_format", f"depth file {path}: expected a single-channel 16-bit PNG, got "
+                                                 f"dtype {raw.dtype} with {1 if raw.ndim == 2 else raw.shape[2]} "
+                                                 "channels")
+        depth = raw.astype(np.float32) * np.float32(camera.depth_scale)
+    else:
+        raise FrameError("bad_depth_format", f"depth file {path}: expected a .png (16-bit) or .npy file")
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(depth) & (depth > 0)
+        if camera.depth_max is not None:
+            valid &= depth < camera.depth_max
+    depth[~valid] = 0.0
+    return depth
+
+
+def read_rgb(path: str | os.PathLike) -> np.ndarray:
+    """RGB image [H, W, 3] uint8 (grey images are repeated, alpha is dropped)."""
+    path = Path(path)
+    image = _decode(path, "RGB")
+    if image.dtype != np.uint8:
+        raise FrameError("bad_rgb_format", f"RGB file {path}: expected an 8-bit image, got dtype {image.dtype}")
+    if image.ndim == 2:
+        return np.repeat(image[:, :, None], 3, axis=2)
+    if image.shape[2] == 4:
+        return cv2.cvtColor(image, cv2.COLOR_BGRA2RGB)
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)  # OpenCV decodes to BGR
+
+
+# the set --------------------------------------------------------------------------------------
+
+
+@dataclass
+class TraversalFrame:
+    rgb: np.ndarray | None  # [H, W, 3] uint8
+    depth: np.ndarray  # [H, W] float32 metres, 0 where invalid
+    intrinsics: Intrinsics  # of the full-size images
+    frame_id: str  # the RGB file's stem
+    sequence: str
+    rgb_path: Path
+    depth_path: Path
+
+
+@dataclass(frozen=True)
+class _Row:
+    line: int
+    rgb: str
+    depth: str
+    sequence: str
+    camera: str
+
+
+class TraversalSet:
+    """An RGB-D traversal set described by ``ROOT/manifest.csv``.
+
+    The manifest and every camera file it names are validated at construction (all problems are
+    reported together, with file and line). Frame files are read by :meth:`frame`; a missing or
+    broken file raises :class:`FrameError` naming the file and its manifest line. With
+    ``check_files=True`` missing files are reported at construction as well.
+    """
+
+    def __init__(self, root: str | os.PathLike, manifest: str = MANIFEST, check_files: bool = False) -> None:
+        self.root = Path(root)
+        self.manifest_path = self.root / manifest
+        self._rows = self._read_manifest()
+        self._cameras = self._load_cameras()
+        problems = self._duplicate_ids()
+        if check_files:
+            problems += [f"{self.manifest_path}, line {r.line}: {col} file {self.root / p} does not exist"
+                         for r in self._rows for col, p in (("rgb", r.rgb), ("depth", r.depth))
+                         if not (self.root / p).is_file()]
+        if problems:
+            raise DatasetError(f"{len(problems)} problem(s) in {self.manifest_path}:\n  " + "\n  ".join(problems))
+
+    def _read_manifest(self) -> list[_Row]:
+        path = self.manifest_path
+        if not path.is_file():
+            raise DatasetError(f"manifest {path} does not exist (build one with 'gaft data index {self.root}')")
+        with open(path, newline="") as f:
+            reader = csv.reader(f)
+            header = next(reader, None)
+            if header is None:
+                raise DatasetError(f"{path}: empty file, expected a header line 'rgb,depth[,sequence][,camera]'")
+            header = [h.strip() for h in header]
+            missing = [c for c in MANIFEST_COLUMNS if c not in header]
+            unknown = [c for c in header if c not in MANIFEST_COLUMNS + OPTIONAL_COLUMNS]
+            if missing or unknown or len(set(header)) != len(header):
+                raise DatasetError(f"{path}, line 1: header {','.join(header)!r} must be 'rgb,depth[,sequence]"
+                                   f"[,camera]' (missing: {missing or 'none'}, unknown: {unknown or 'none'})")
+            col = {name: header.index(name) for name in header}
+            rows, problems = [], []
+            for values in reader:
+                line = reader.line_num
+                if not any(v.strip() for v in values):
+                    continue
+                if len(values) != len(header):
+                    problems.append(f"{path}, line {line}: {len(values)} fields, expected {len(header)}")
+                    continue
+                get = {name: values[i].strip() for name, i in col.items()}
+                for name in MANIFEST_COLUMNS:
+                    if not get[name]:
+                        problems.append(f"{path}, line {line}: empty {name!r} path")
+                if get["rgb"] and Path(get["rgb"]).suffix.lower() not in RGB_SUFFIXES:
+                    problems.append(f"{path}, line {line}: rgb {get['rgb']!r} must be one of {RGB_SUFFIXES}")
+                if get["depth"] and Path(get["depth"]).suffix.lower() not in DEPTH_SUFFIXES:
+                    problems.append(f"{path}, line {line}: depth {get['depth']!r} must be one of {DEPTH_SUFFIXES}")
+                rows.append(_Row(line, get["rgb"], get["depth"], get.get("sequence", ""),
+                                 get.get("camera") or DEFAULT_CAMERA))
+        if problems:
+            raise DatasetError(f"{len(problems)} problem(s) in {path}:\n  " + "\n  ".join(problems))
+        if not rows:
+            raise DatasetError(f"{path}: no frames listed")
+        return rows
+
+    def _load_cameras(self) -> dict[str, Camera]:
+        cameras, problems = {}, []
+        for name in sorted({r.camera for r in self._rows}):
+            first = next(r.line for r in self._rows if r.camera == name)
+            try:
+                cameras[name] = load_camera(self.root / name)
+            except DatasetError as exc:
+                problems.append(f"{exc} (named by {self.manifest_path}, line {first})")
+        if problems:
+            raise DatasetError("\n".join(problems))
+        return cameras
+
+    def _duplicate_ids(self) -> list[str]:
+        seen: dict[str, int] = {}
+        problems = []
+        for r in self._rows:
+            fid = Path(r.rgb).stem
+            if fid in seen:
+                problems.append(f"{self.manifest_path}, line {r.line}: frame id {fid!r} (the RGB file stem) also on "
+                                f"line {seen[fid]}; frame ids must be unique")
+            else:
+                seen[fid] = r.line
+        return problems
+
+    def __len__(self) -> int:
+        return len(self._rows)
+
+    @property
+    def frame_ids(self) -> list[str]:
+        return [Path(r.rgb).stem for r in self._rows]
+
+    @property
+    def sequences(self) -> list[str]:
+        """Sequence of every frame, in manifest order ('' where the manifest has none)."""
+        return [r.sequence for r in self._rows]
+
+    def camera(self, i: int) -> Camera:
+        return self._cameras[self._rows[i].camera]
+
+    def location(self, i: int) -> str:
+        return f"{self.manifest_path}, line {self._rows[i].line}"
+
+    def _frame_error(self, i: int, exc: FrameError) -> FrameError:
+        return FrameError(exc.reason, f"{exc} ({self.location(i)})")
+
+    def depth(self, i: int) -> np.ndarray:
+        """Depth map of frame ``i`` [H, W] float32 metres (0 invalid), checked against its camera's size."""
+        row, camera = self._rows[i], self.camera(i)
+        path = self.root / row.depth
+        try:
+            depth = read_depth(path, camera)
+        except FrameError as exc:
+            raise self._frame_error(i, exc) from exc
+        if depth.shape != (camera.height, camera.width):
+            raise FrameError("size_mismatch", f"depth file {path} is {depth.shape[1]}x{depth.shape[0]} but camera "
+                                              f"{camera.path} says {camera.width}x{camera.height} "
+                                              f"({self.location(i)})")
+        return depth
+
+    def frame(self, i: int, rgb: bool = True) -> TraversalFrame:
+        """Read frame ``i`` (RGB optional). Raises :class:`FrameError` naming the file and manifest line."""
+        if not 0 <= i < len(self._rows):
+            raise IndexError(f"frame {i} out of range: the set has {len(self._rows)} frames")
+        row, camera = self._rows[i], self.camera(i)
+        rgb_path, depth_path = self.root / row.rgb, self.root / row.depth
+        depth = self.depth(i)
+        image = None
+        if rgb:
+            try:
+                image = read_rgb(rgb_path)
+            except FrameError as exc:
+                raise self._frame_error(i, exc) from exc
+            if image.shape[:2] != depth.shape:
+                raise FrameError("size_mismatch", f"RGB file {rgb_path} is {image.shape[1]}x{image.shape[0]} but "
+                                                  f"depth file {depth_path} is {depth.shape[1]}x{depth.shape[0]} "
+                                                  f"({self.location(i)})")
+        return TraversalFrame(image, depth, camera.intrinsics, rgb_path.stem, row.sequence, rgb_path, depth_path)
+
+
+# building a manifest --------------------------------------------------------------------------
+
+
+@dataclass
+class IndexResult:
+    pairs: list[tuple[str, str, str]]  # (rgb, depth, sequence), paths relative to ROOT
+    rgb_only: list[str]
+    depth_only: list[str]
+    ambiguous: list[str]  # a key with several files on one side (a.png and a.jpg)
+
+
+def _files_by_key(root: Path, folder: Path, suffixes: Iterable[str]) -> tuple[dict[str, str], list[str]]:
+    found: dict[str, list[str]] = {}
+    for path in sorted(folder.rglob("*")):
+        if path.is_file() and path.suffix.lower() in suffixes and not path.name.startswith("."):
+            key = path.relative_to(folder).with_suffix("").as_posix()
+            found.setdefault(key, []).append(path.relative_to(root).as_posix())
+    unique = {k: v[0] for k, v in found.items() if len(v) == 1}
+    ambiguous = [p for v in found.values() if len(v) > 1 for p in v]
+    return unique, ambiguous
+
+
+def index_folder(root: str | os.PathLike, rgb_dir: str = "rgb", depth_dir: str = "depth",
+                 sequence_from_dir: bool = False) -> IndexResult:
+    """Pair RGB and depth files with the same path below their folders (same stem, same subfolder).
+
+    With ``sequence_from_dir`` the subfolder of a file below ``rgb_dir`` names its sequence.
+    """
+    root = Path(root)
+    folders = {"rgb": root / rgb_dir, "depth": root / depth_dir}
+    for what, folder in folders.items():
+        if not folder.is_dir():
+            raise DatasetError(f"{what} folder {folder} does not exist")
+    rgb, amb_rgb = _files_by_key(root, folders["rgb"], RGB_SUFFIXES)
+    depth, amb_depth = _files_by_key(root, folders["depth"], DEPTH_SUFFIXES)
+    keys = sorted(set(rgb) & set(depth))
+    pairs = [(rgb[k], depth[k], Path(k).parent.as_posix() if sequence_from_dir and "/" in k else "") for k in keys]
+    return IndexResult(pairs, sorted(rgb[k] for k in set(rgb) - set(depth)),
+                       sorted(depth[k] for k in set(depth) - set(rgb)), amb_rgb + amb_depth)
+
+
+def write_manifest(path: str | os.PathLike, pairs: list[tuple[str, str, str]], with_sequence: bool) -> None:
+    """Write ``manifest.csv`` atomically from (rgb, depth, sequence) rows."""
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(["rgb", "depth", "sequence"] if with_sequence else ["rgb", "depth"])
+    for rgb, depth, sequence in pairs:
+        writer.writerow([rgb, depth, sequence] if with_sequence else [rgb, depth])
+    atomic_write_text(path, buffer.getvalue())
