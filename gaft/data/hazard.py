@@ -1,0 +1,195 @@
+"""The Stage-2 hazard set (SPEC §2.2): ``ROOT/manifest.csv`` with ``path,label,scenario[,sequence][,frame_id]``.
+
+:meth:`HazardManifest.load` validates the whole manifest before any compute and raises one
+:class:`ManifestError` that lists every problem with its file and line.
+"""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+MANIFEST_NAME = "manifest.csv"
+REQUIRED_COLUMNS = ("path", "label", "scenario")
+OPTIONAL_COLUMNS = ("sequence", "frame_id")
+
+
+@dataclass(frozen=True)
+class ManifestProblem:
+    file: str
+    line: int | None  # 1-based line of the CSV (the header is line 1); None for whole-file problems
+    message: str
+
+    def __str__(self) -> str:
+        return f"{self.file}:{self.line}: {self.message}" if self.line is not None else f"{self.file}: {self.message}"
+
+
+class ManifestError(ValueError):
+    """Every problem found in a manifest, one per line of the message (``problems`` holds them)."""
+
+    def __init__(self, problems: list[ManifestProblem]) -> None:
+        self.problems = list(problems)
+        count = len(self.problems)
+        listing = "\n".join(f"  {p}" for p in self.problems)
+        super().__init__(f"{count} problem{'s' if count != 1 else ''} in the hazard manifest:\n{listing}")
+
+
+@dataclass(frozen=True)
+class HazardRow:
+    path: str  # relative to the root
+    label: int  # 1 hazard, 0 normal
+    scenario: str  # "" for normals
+    sequence: str  # "" when the manifest has no sequence column
+    frame_id: str  # defaults to path
+    line: int  # line of the manifest
+
+
+@dataclass
+class HazardManifest:
+    """A validated hazard set."""
+
+    root: Path
+    rows: list[HazardRow] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def __getitem__(self, i: int) -> HazardRow:
+        return self.rows[i]
+
+    @property
+    def scenarios(self) -> list[str]:
+        return sorted({r.scenario for r in self.rows if r.label == 1})
+
+    @property
+    def labels(self) -> np.ndarray:
+        return np.array([r.label for r in self.rows], dtype=np.int8)
+
+    def read_rgb(self, i: int) -> np.ndarray:
+        """Image of row ``i`` as uint8 RGB [H, W, 3]."""
+        row = self.rows[i]
+        file = self.root / row.path
+        bgr = cv2.imread(str(file), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise OSError(f"{self.root / MANIFEST_NAME}:{row.line}: cannot read image {file}")
+        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+    @classmethod
+    def load(cls, root: str | Path, decode: bool = False) -> HazardManifest:
+        """Read and validate ``root/manifest.csv``.
+
+        Args:
+            root: folder of the hazard set; paths in the manifest are relative to it.
+            decode: fully decode every image to prove it is readable (slow). By default a file must
+                exist and its header must name a format OpenCV can decode.
+
+        Raises:
+            ManifestError: listing every problem (missing columns, bad labels, positives without a
+                scenario, normals with one, fewer than two scenarios, duplicate paths or frame ids,
+                missing or unreadable files).
+        """
+        root = Path(root)
+        file = root / MANIFEST_NAME
+        name = str(file)
+        if not file.is_file():
+            raise ManifestError([ManifestProblem(name, None, "manifest not found")])
+        problems: list[ManifestProblem] = []
+        with file.open(newline="", encoding="utf-8-sig") as handle:
+            reader = csv.reader(handle)
+            header = next(reader, None)
+            if header is None:
+                raise ManifestError([ManifestProblem(name, 1, "empty file; expected a header path,label,scenario")])
+            header = [h.strip() for h in header]
+            missing = [c for c in REQUIRED_COLUMNS if c not in header]
+            if missing:
+                problems.append(
+                    ManifestProblem(
+                        name, 1, f"missing column(s) {', '.join(missing)}; header must be "
+                        f"path,label,scenario[,sequence][,frame_id], got {','.join(header)}"
+                    )
+                )
+                raise ManifestError(problems)
+            col = {c: header.index(c) for c in (*REQUIRED_COLUMNS, *OPTIONAL_COLUMNS) if c in header}
+            records = list(reader)
+
+        rows: list[HazardRow] = []
+        seen_path: dict[str, int] = {}
+        seen_id: dict[str, int] = {}
+        positive_scenarios: set[str] = set()  # counted on every positive line, even one with other problems
+        for offset, fields in enumerate(records):
+            line = offset + 2
+            if not fields or all(not f.strip() for f in fields):
+                continue  # blank line
+            if len(fields) != len(header):
+                problems.append(ManifestProblem(name, line, f"expected {len(header)} fields, got {len(fields)}"))
+                continue
+            get = {c: fields[i].strip() for c, i in col.items()}
+            path, label_text, scenario = get["path"], get["label"], get["scenario"]
+            frame_id = get.get("frame_id") or path
+            if label_text == "1" and scenario:
+                positive_scenarios.add(scenario)
+            ok = True
+            if not path:
+                problems.append(ManifestProblem(name, line, "empty path"))
+                ok = False
+            if label_text not in ("0", "1"):
+                problems.append(ManifestProblem(name, line, f"label must be 0 or 1, got {label_text!r}"))
+                ok = False
+            elif label_text == "1" and not scenario:
+                problems.append(ManifestProblem(name, line, "positive (label 1) without a scenario"))
+                ok = False
+            elif label_text == "0" and scenario:
+                message = f"normal (label 0) has scenario {scenario!r}; leave it empty"
+                problems.append(ManifestProblem(name, line, message))
+                ok = False
+            if path in seen_path:
+                first = seen_path[path]
+                problems.append(ManifestProblem(name, line, f"duplicate path {path!r} (first on line {first})"))
+                ok = False
+            elif path:
+                seen_path[path] = line
+            if frame_id in seen_id:
+                if frame_id != path or "frame_id" in col:
+                    problems.append(
+                        ManifestProblem(
+                            name, line, f"duplicate frame_id {frame_id!r} (first on line {seen_id[frame_id]})"
+                        )
+                    )
+                ok = False
+            else:
+                seen_id[frame_id] = line
+            if path:
+                image = root / path
+                if not image.is_file():
+                    problems.append(ManifestProblem(name, line, f"file {path!r} not found under {root}"))
+                    ok = False
+                elif not _readable(image, decode):
+                    problems.append(ManifestProblem(name, line, f"file {path!r} is not a readable image"))
+                    ok = False
+            if ok:
+                rows.append(HazardRow(path, int(label_text), scenario, get.get("sequence", ""), frame_id, line))
+        declared = sorted(positive_scenarios)
+        if len(declared) < 2:
+            problems.append(
+                ManifestProblem(
+                    name, None, f"LOSO needs positives of at least two scenarios, found {declared or 'none'}"
+                )
+            )
+        if not any(r.label == 0 for r in rows) and not problems:
+            problems.append(ManifestProblem(name, None, "no normal frames (label 0)"))
+        if problems:
+            raise ManifestError(problems)
+        return cls(root=root, rows=rows)
+
+
+def _readable(path: Path, decode: bool) -> bool:
+    if decode:
+        return cv2.imread(str(path), cv2.IMREAD_COLOR) is not None
+    try:
+        return bool(cv2.haveImageReader(str(path)))  # checks the file's signature, not the pixels
+    except cv2.error:
+        return False

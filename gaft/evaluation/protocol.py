@@ -1,0 +1,481 @@
+"""The repeated-LOSO hazard protocol on cached features (SPEC §9).
+
+For every repetition and direction (:mod:`gaft.evaluation.splits`): train one probe per inner fold
+and score that fold's held-out originals; choose the F_β-optimal threshold on the pooled out-of-fold
+scores; refit the probe on the whole outer training set; apply it with that threshold to the test set.
+All probes of a chunk of repetitions (inner and outer, every direction) are trained by one call of
+:func:`gaft.heads.probe.fit_probes`.
+
+Output directory:
+
+- ``protocol.json``: the settings; a rerun with different settings is refused, naming the keys.
+- ``results.csv``: one row per (repetition, direction), rewritten atomically after every chunk. A
+  rerun continues at the first unfinished repetition, so an interrupted evaluation ends with the
+  same file as an uninterrupted one. Chunks are aligned to multiples of ``chunk`` and always train
+  their full width, so floating-point results do not depend on where a run was interrupted.
+- ``summary.json``: means and SDs over repetitions, counts, trivial references and notes.
+- ``tensorboard/``: per-repetition F2 and its running mean, the first repetition's PR curves, hparams.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import tempfile
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gaft.evaluation.features import FeatureTable, load_features
+from gaft.evaluation.metrics import always_positive_fbeta, best_threshold, confusion, stratified_random_fbeta
+from gaft.evaluation.splits import LosoSplitter, Split
+from gaft.heads.probe import ProbeConfig, fit_probes, fit_probes_sequential
+
+PROTOCOL_FILE = "protocol.json"
+RESULTS_FILE = "results.csv"
+SUMMARY_FILE = "summary.json"
+RESULT_COLUMNS = (
+    "repetition",
+    "direction",
+    "heldout_scenario",
+    "split_id",
+    "threshold",
+    "tp",
+    "fp",
+    "fn",
+    "tn",
+    "f2",
+    "recall",
+    "precision",
+    "inner_cv_f2",
+    "outer_train_f2",
+    "predicted_positive_rate",
+    "zero_recall",
+)
+SUMMARY_METRICS = ("f2", "recall", "precision", "inner_cv_f2", "outer_train_f2", "predicted_positive_rate")
+BACKENDS = ("batched", "sequential")
+SUMMARY_PASSTHROUGH = ("group", "setting", "table")  # read by the report when present in the features' meta
+
+
+class ProtocolError(ValueError):
+    """The output directory holds an evaluation with other settings, or a setting is invalid."""
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file in the same folder and ``os.replace``."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", newline="") as handle:
+            handle.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+# one chunk of repetitions -----------------------------------------------------------------------
+
+
+@dataclass
+class ChunkOutput:
+    rows: list[dict[str, Any]]  # one per (repetition, direction), in order
+    test_scores: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]  # (rep, dir) → (labels, scores)
+
+
+def _pad(arrays: list[np.ndarray], fill: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Stack 1-D arrays of different lengths → ([S, n_max] padded, [S, n_max] valid)."""
+    width = max(len(a) for a in arrays)
+    out = np.full((len(arrays), width), fill, dtype=np.float64)
+    valid = np.arange(width)[None, :] < np.array([len(a) for a in arrays])[:, None]
+    out[valid] = np.concatenate(arrays)
+    return out, valid
+
+
+def evaluate_chunk(
+    table: FeatureTable,
+    splits: list[Split],
+    folds: int,
+    beta: float,
+    probe: ProbeConfig,
+    backend: str = "batched",
+    device: str | None = None,
+) -> ChunkOutput:
+    """Train every probe of ``splits`` in one batch and score them (pure: writes nothing)."""
+    n, per_split = len(table), folds + 1  # probes per split: the inner folds, then the outer refit
+    mask = np.zeros((len(splits) * per_split, n), dtype=bool)  # [M, N]
+    for i, sp in enumerate(splits):
+        base = i * per_split
+        mask[base : base + folds, sp.train] = sp.fold[None, :] != np.arange(folds)[:, None]
+        mask[base + folds, sp.train] = True
+    groups = np.repeat([sp.direction for sp in splits], per_split)
+    if backend == "batched":
+        probes = fit_probes(table.features, table.label, mask, probe, groups=groups, device=device)
+    else:
+        probes = fit_probes_sequential(table.features, table.label, mask, probe)
+    scores = probes.scores(table.features).cpu().numpy().astype(np.float64)  # [M, N]
+
+    y, aug = table.label.astype(bool), table.is_augmented
+    oof, oof_y, test, test_y, fit_s, fit_y = [], [], [], [], [], []
+    for i, sp in enumerate(splits):
+        base = i * per_split
+        orig = ~aug[sp.train]
+        rows = sp.train[orig]  # out-of-fold scores only on originals
+        oof.append(scores[base + sp.fold[orig], rows])
+        oof_y.append(y[rows])
+        fit_s.append(scores[base + folds, rows])
+        fit_y.append(y[rows])
+        test.append(scores[base + folds, sp.test])
+        test_y.append(y[sp.test])
+    oof_s, oof_valid = _pad(oof)
+    threshold, inner_f = best_threshold(oof_s, _pad(oof_y)[0], oof_valid, beta)
+    test_s, test_valid = _pad(test)
+    c = confusion(test_s, _pad(test_y)[0], threshold, test_valid)
+    fit_pad, fit_valid = _pad(fit_s)
+    outer_f = confusion(fit_pad, _pad(fit_y)[0], threshold, fit_valid).fbeta(beta)
+    f, rec, prec, ppr = c.fbeta(beta), c.recall(), c.precision(), c.predicted_positive_rate()
+
+    rows = []
+    for i, sp in enumerate(splits):
+        rows.append(
+            {
+                "repetition": sp.repetition,
+                "direction": sp.direction,
+                "heldout_scenario": sp.heldout,
+                "split_id": sp.split_id,
+                "threshold": float(threshold[i]),
+                "tp": int(c.tp[i]),
+                "fp": int(c.fp[i]),
+                "fn": int(c.fn[i]),
+                "tn": int(c.tn[i]),
+                "f2": float(f[i]),
+                "recall": float(rec[i]),
+                "precision": float(prec[i]),
+                "inner_cv_f2": float(inner_f[i]),
+                "outer_train_f2": float(outer_f[i]),
+                "predicted_positive_rate": float(ppr[i]),
+                "zero_recall": int(c.tp[i] == 0),
+            }
+        )
+    test_scores = {(sp.repetition, sp.direction): (test_y[i], test[i]) for i, sp in enumerate(splits)}
+    return ChunkOutput(rows=rows, test_scores=test_scores)
+
+
+# results file -----------------------------------------------------------------------------------
+
+
+def _format(value: Any) -> str:
+    return repr(value) if isinstance(value, float) else str(value)
+
+
+def _results_text(rows: list[dict[str, Any]]) -> str:
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(RESULT_COLUMNS)
+    for row in rows:
+        writer.writerow([_format(row[c]) for c in RESULT_COLUMNS])
+    return buffer.getvalue()
+
+
+def _parse_row(raw: dict[str, str], file: Path, line: int) -> dict[str, Any]:
+    try:
+        row: dict[str, Any] = {}
+        for c in RESULT_COLUMNS:
+            text = raw[c]
+            if c in ("heldout_scenario", "split_id"):
+                row[c] = text
+            elif c in ("repetition", "direction", "tp", "fp", "fn", "tn", "zero_recall"):
+                row[c] = int(text)
+            else:
+                row[c] = float(text)
+        return row
+    except (KeyError, TypeError, ValueError) as err:
+        raise ProtocolError(f"{file}, line {line}: malformed row ({err}); delete the file to start over") from err
+
+
+def read_results(path: Path) -> list[dict[str, Any]]:
+    """Rows of an existing ``results.csv`` (typed), in file order."""
+    with path.open(newline="") as handle:
+        reader = csv.DictReader(handle)
+        missing = [c for c in RESULT_COLUMNS if c not in (reader.fieldnames or [])]
+        if missing:
+            raise ProtocolError(f"{path}, line 1: missing column(s) {', '.join(missing)}")
+        return [_parse_row(raw, path, i + 2) for i, raw in enumerate(reader)]
+
+
+def _complete_prefix(rows: list[dict[str, Any]], k: int) -> int:
+    """First repetition that does not have all k directions recorded."""
+    seen: dict[int, set[int]] = {}
+    for row in rows:
+        seen.setdefault(row["repetition"], set()).add(row["direction"])
+    r = 0
+    while seen.get(r) == set(range(k)):
+        r += 1
+    return r
+
+
+# summary ----------------------------------------------------------------------------------------
+
+
+def summarise(
+    rows: list[dict[str, Any]],
+    table: FeatureTable,
+    settings: Mapping[str, Any],
+    repetitions: int,
+    header: Mapping[str, Any],
+    notes: list[str],
+) -> dict[str, Any]:
+    """``summary.json`` content from the result rows of repetitions ``0 .. repetitions-1``."""
+    rows = [r for r in rows if r["repetition"] < repetitions]
+    reps = sorted({r["repetition"] for r in rows})
+    index = {rep: i for i, rep in enumerate(reps)}
+    rep_of = np.array([index[r["repetition"]] for r in rows], dtype=np.int64)
+    per_rep = np.bincount(rep_of, minlength=len(reps)).astype(np.float64) if rows else np.zeros(0)
+
+    def repetition_scores(name: str) -> np.ndarray:
+        values = np.array([r[name] for r in rows], dtype=np.float64)
+        return np.bincount(rep_of, weights=values, minlength=len(reps)) / np.maximum(per_rep, 1)
+
+    def mean_sd(values: np.ndarray) -> dict[str, float | None]:
+        if len(values) == 0:
+            return {"mean": None, "sd": None}
+        sd = float(np.std(values, ddof=1)) if len(values) > 1 else None
+        return {"mean": float(np.mean(values)), "sd": sd}
+
+    totals = np.array([r["tp"] + r["fp"] + r["fn"] + r["tn"] for r in rows], dtype=np.float64)
+    positives = np.array([r["tp"] + r["fn"] for r in rows], dtype=np.float64)
+    prevalence = float(np.mean(positives / totals)) if rows else math.nan
+    beta = float(settings["beta"])
+    return {
+        **header,
+        "protocol": {
+            "seed": settings["seed"],
+            "repetitions": int(repetitions),
+            "folds": settings["folds"],
+            "beta": beta,
+            "normal_split_by": settings["normal_split_by"],
+            "scenarios": list(settings["scenarios"]),
+        },
+        "repetitions_done": len(reps),
+        "counts": table.counts(),
+        "metrics": {name: mean_sd(repetition_scores(name)) for name in SUMMARY_METRICS},
+        "zero_recall_rate": float(np.mean([r["zero_recall"] for r in rows])) if rows else None,
+        "references": {
+            "prevalence": prevalence,
+            "stratified_random_f2": float(stratified_random_fbeta(prevalence, beta)),
+            "always_hazard_f2": float(always_positive_fbeta(prevalence, beta)),
+        },
+        "notes": notes,
+    }
+
+
+# the protocol -----------------------------------------------------------------------------------
+
+
+def _check_settings(out: Path, settings: dict[str, Any]) -> None:
+    file = out / PROTOCOL_FILE
+    if not file.is_file():
+        if (out / RESULTS_FILE).is_file():
+            raise ProtocolError(f"{out / RESULTS_FILE} exists without {PROTOCOL_FILE}; use an empty output directory")
+        return
+    try:
+        recorded = json.loads(file.read_text()).get("settings", {})
+    except (json.JSONDecodeError, AttributeError) as err:
+        raise ProtocolError(f"{file}: not a protocol record ({err})") from err
+    differing = [
+        f"{key}: recorded {recorded.get(key)!r}, requested {settings[key]!r}"
+        for key in settings
+        if recorded.get(key) != settings[key]
+    ]
+    differing += [f"{key}: recorded {recorded[key]!r}, requested none" for key in recorded if key not in settings]
+    if differing:
+        raise ProtocolError(
+            f"{out} holds an evaluation with other settings; use another output directory or the same settings. "
+            "Differing: " + "; ".join(differing)
+        )
+
+
+def run_protocol(
+    features: FeatureTable | str | Path,
+    out_dir: str | Path,
+    repetitions: int = 50,
+    seed: int = 0,
+    folds: int = 5,
+    beta: float = 2.0,
+    probe: ProbeConfig | None = None,
+    normal_split_by: str = "frame",
+    method: str | None = None,
+    run: int | None = None,
+    adapter_params: int | None = None,
+    chunk: int = 10,
+    backend: str = "batched",
+    device: str | None = None,
+    progress: bool = True,
+    tensorboard: bool = True,
+    extra_summary: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Run (or continue) the repeated-LOSO protocol on a feature table; returns the summary.
+
+    Args:
+        features: a :class:`FeatureTable` or the path of a feature file.
+        out_dir: output directory (created; resumed when it holds the same protocol).
+        repetitions: R, repetitions to have when done.
+        seed: protocol seed; splits depend on (seed, repetition) only.
+        folds: inner CV folds.
+        beta: β of F_β (the column is named ``f2`` whatever β is).
+        probe: probe training settings (default: :class:`ProbeConfig`'s, SPEC §9).
+        normal_split_by: ``frame`` or ``sequence``.
+        method, run, adapter_params: recorded in the summary; default to the features' ``meta``.
+        chunk: repetitions whose probes are trained in one batch (memory ∝ chunk).
+        backend: ``batched`` (:func:`fit_probes`) or ``sequential`` (the oracle, for checks and timing).
+        device: where the batched backend trains (default CPU; e.g. ``cuda``).
+        progress: show a progress bar over repetitions.
+        tensorboard: write TensorBoard logs under ``out_dir/tensorboard``.
+        extra_summary: further top-level keys of ``summary.json`` (e.g. ``group``/``setting`` of an ablation).
+    """
+    table = features if isinstance(features, FeatureTable) else load_features(features)
+    probe = probe or ProbeConfig()
+    if backend not in BACKENDS:
+        raise ProtocolError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if repetitions < 1 or chunk < 1:
+        raise ProtocolError(f"repetitions and chunk must be at least 1, got {repetitions} and {chunk}")
+    if beta <= 0:
+        raise ProtocolError(f"beta must be positive, got {beta}")
+    splitter = LosoSplitter(table, seed=seed, folds=folds, normal_split_by=normal_split_by)
+    meta = table.meta
+    method = method or meta.get("method") or "unknown"
+    run = meta.get("run") if run is None else run
+    adapter_params = int(meta.get("adapter_params") or 0) if adapter_params is None else int(adapter_params)
+    settings = json.loads(
+        json.dumps(
+            {
+                "seed": int(seed),
+                "folds": int(folds),
+                "beta": float(beta),
+                "normal_split_by": normal_split_by,
+                "scenarios": splitter.scenarios,
+                "probe": probe.to_dict(),
+                "chunk": int(chunk),
+                "backend": backend,
+                "device": str(device or "cpu"),
+                "features": table.fingerprint(),
+                "method": method,
+                "run": run,
+            }
+        )
+    )
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    _check_settings(out, settings)
+    write_atomic(
+        out / PROTOCOL_FILE,
+        json.dumps({"settings": settings, "repetitions": int(repetitions), "columns": list(RESULT_COLUMNS)}, indent=2),
+    )
+
+    k = splitter.k
+    rows = read_results(out / RESULTS_FILE) if (out / RESULTS_FILE).is_file() else []
+    start = _complete_prefix(rows, k)
+    rows = [r for r in rows if r["repetition"] < start]
+
+    writer = _tensorboard(out) if tensorboard else None
+    bar = _progress(progress, repetitions, min(start, repetitions))
+    try:
+        first_chunk = start // chunk
+        for c in range(first_chunk, -(-repetitions // chunk)):
+            block = range(c * chunk, (c + 1) * chunk)  # full aligned width, see module docstring
+            splits = [sp for r in block for sp in splitter.splits(r)]
+            result = evaluate_chunk(table, splits, folds, beta, probe, backend, device)
+            keep = [r for r in result.rows if start <= r["repetition"] < repetitions]
+            rows.extend(keep)
+            write_atomic(out / RESULTS_FILE, _results_text(rows))
+            if writer is not None:
+                _log_chunk(writer, rows, keep, result, splitter.scenarios)
+            if bar is not None:
+                bar[0].update(bar[1], advance=len({r["repetition"] for r in keep}))
+    finally:
+        if bar is not None:
+            bar[0].stop()
+
+    header = {
+        "method": method,
+        "run": run,
+        "adapter_params": adapter_params,
+        "pooling": meta.get("pooling"),
+    }
+    for key in SUMMARY_PASSTHROUGH:
+        if key in meta:
+            header[key] = meta[key]
+    header.update(extra_summary or {})
+    notes = [
+        f"F_beta with beta={beta:g}; recall is 0 without positives and precision is 0 where a direction "
+        "predicts no hazard",
+        "mean and SD (ddof=1) over repetition scores; a repetition score is the mean over its "
+        f"{k} directions",
+        "references use the mean test prevalence over the evaluated directions",
+    ]
+    if backend != "batched":
+        notes.append(f"probes trained by the {backend} backend")
+    notes += [str(n) for n in meta.get("notes", []) if isinstance(meta.get("notes"), list)]
+    summary = summarise(rows, table, settings, repetitions, header, notes)
+    write_atomic(out / SUMMARY_FILE, json.dumps(summary, indent=2))
+    if writer is not None:
+        _log_hparams(writer, settings, summary)
+        writer.close()
+    return summary
+
+
+# logging ----------------------------------------------------------------------------------------
+
+
+def _progress(enabled: bool, total: int, done: int):
+    if not enabled:
+        return None
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    bar = Progress(
+        TextColumn("LOSO repetitions"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(), transient=False
+    )
+    bar.start()
+    return bar, bar.add_task("loso", total=total, completed=done)
+
+
+def _tensorboard(out: Path):
+    from torch.utils.tensorboard import SummaryWriter
+
+    return SummaryWriter(log_dir=str(out / "tensorboard"))
+
+
+def _log_chunk(writer, rows, new_rows, result: ChunkOutput, scenarios: list[str]) -> None:
+    reps = sorted({r["repetition"] for r in new_rows})
+    by_rep: dict[int, list[float]] = {}
+    for row in rows:
+        by_rep.setdefault(row["repetition"], []).append(row["f2"])
+    for rep in reps:
+        score = float(np.mean(by_rep[rep]))
+        running = float(np.mean([np.mean(by_rep[r]) for r in by_rep if r <= rep]))
+        writer.add_scalar("loso/f2", score, rep)
+        writer.add_scalar("loso/f2_running_mean", running, rep)
+        for name in ("recall", "precision", "inner_cv_f2", "outer_train_f2"):
+            values = [r[name] for r in new_rows if r["repetition"] == rep]
+            writer.add_scalar(f"loso/{name}", float(np.mean(values)), rep)
+    if 0 in reps:
+        for direction, name in enumerate(scenarios):
+            labels, scores = result.test_scores[(0, direction)]
+            probs = 1.0 / (1.0 + np.exp(-scores))
+            writer.add_pr_curve(f"loso/test_pr_heldout_{name}", labels.astype(int), probs, global_step=0)
+    writer.flush()
+
+
+def _log_hparams(writer, settings: Mapping[str, Any], summary: Mapping[str, Any]) -> None:
+    flat = {k: v for k, v in settings.items() if isinstance(v, (int, float, str, bool))}
+    flat.update({f"probe.{k}": v for k, v in settings["probe"].items() if isinstance(v, (int, float, str, bool))})
+    flat["repetitions"] = summary["protocol"]["repetitions"]
+    metrics = {f"hparam/{k}": v["mean"] for k, v in summary["metrics"].items() if v["mean"] is not None}
+    if metrics:
+        writer.add_hparams(flat, metrics, run_name="hparams")
