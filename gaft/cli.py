@@ -31,12 +31,29 @@ def _lightning_cli_class():
             if callable(hook):
                 hook(parser)
 
+        def before_instantiate_classes(self) -> None:
+            # SPEC §8: bf16-mixed on a GPU, fp32 on the CPU; one config file serves both
+            config = self.config[self.subcommand] if self.subcommand else self.config
+            trainer = config.get("trainer")
+            if trainer is None or trainer.get("precision") != "bf16-mixed":
+                return
+            accelerator = trainer.get("accelerator")
+            import torch
+
+            if accelerator == "cpu" or (accelerator in ("auto", None) and not torch.cuda.is_available()):
+                from lightning.pytorch.utilities import rank_zero_info
+
+                trainer["precision"] = "32-true"
+                rank_zero_info("gaft: no GPU in use, so trainer.precision bf16-mixed runs as 32-true (fp32)")
+
     return GaftCLI
 
 
 def lightning_cli(args: Sequence[str] | None = None, run: bool = True):
     """Build (and by default run) the LightningCLI; ``args`` as for ``LightningCLI(args=...)``."""
     cli_class = _lightning_cli_class()
+    if args is not None and list(args) == sys.argv[1:]:
+        args = None  # the command line itself: LightningCLI warns when it is given twice
     return cli_class(args=list(args) if args is not None else None, run=run)
 
 

@@ -1,0 +1,54 @@
+# Stage 2, the frozen baseline (Table 1 "frozen", Table 3 "rollout"): frozen DINOv2 ViT-S/14, patch tokens
+# pooled by attention rollout, affine focal-loss probe, 50 repetitions of leave-one-scenario-out.
+# Features of every pooling in `pooling` are cached, so the `mean` / `cls` controls reuse this forward:
+#
+#   gaft test --config configs/probe/frozen_rollout.yaml --data.root HAZARD_DIR \
+#             --model.backbone.weights dinov2_vits14_pretrain.pth
+#   gaft test --config configs/probe/frozen_rollout.yaml --data.root HAZARD_DIR \
+#             --model.backbone.weights dinov2_vits14_pretrain.pth --model.pooling '[mean, rollout, cls]' \
+#             --model.out_dir runs/probe/frozen_mean --model.method frozen_mean
+trainer:
+  accelerator: auto
+  devices: 1
+  precision: 32-true
+  logger: false
+  enable_checkpointing: false
+  default_root_dir: runs/probe/frozen_rollout  # config.yaml of the run lands here
+model:
+  class_path: gaft.modules.features.HazardFeatureExtractor
+  init_args:
+    backbone:
+      name: dinov2_vits14
+      weights: null  # --model.backbone.weights FILE (without it: random init, with a warning)
+      img_size: 224
+    adapter: null
+    pooling: [rollout, mean, cls]  # the first is evaluated; all are cached
+    method: frozen_rollout
+    run: null
+    out_dir: runs/probe/frozen_rollout
+    cache_dir: runs/cache/features
+    protocol:
+      repetitions: 50
+      seed: 0
+      folds: 5
+      beta: 2.0
+      normal_split_by: frame
+      chunk: 10
+      probe:
+        lr: 0.01
+        steps: 300
+        weight_decay: 0.0
+        alpha: 0.75
+        gamma: 2.0
+      tensorboard: true
+      progress: true
+data:
+  class_path: gaft.data.hazard_datamodule.HazardDataModule
+  init_args:
+    root: null  # --data.root HAZARD_DIR (holds manifest.csv)
+    batch_size: 32
+    num_workers: 4
+    variants: 20
+    augment_seed: 0
+    size: 224
+    crop: 448

@@ -1,0 +1,53 @@
+# Stage 2 of GAFT (Table 1 "GAFT QKV", "GAFT QKV+MLP"): DINOv2 ViT-S/14 with the adapter file of one Stage-1
+# run, patch tokens pooled by attention rollout, affine focal-loss probe, 50 repetitions of LOSO. The method
+# name defaults to gaft_<adapter name> (e.g. gaft_lora_qkv_mlp) and `run` pairs it with other methods:
+#
+#   gaft test --config configs/probe/gaft.yaml --data.root HAZARD_DIR \
+#             --model.backbone.weights dinov2_vits14_pretrain.pth \
+#             --model.adapter runs/gaft_qkv_mlp/seed3/adapter.safetensors --model.run 3
+trainer:
+  accelerator: auto
+  devices: 1
+  precision: 32-true
+  logger: false
+  enable_checkpointing: false
+  default_root_dir: runs/probe/gaft
+model:
+  class_path: gaft.modules.features.HazardFeatureExtractor
+  init_args:
+    backbone:
+      name: dinov2_vits14
+      weights: null  # --model.backbone.weights FILE: the weights the adapter was trained on (checked by hash)
+      img_size: 224
+    adapter: null  # --model.adapter FILE.safetensors (required)
+    require_adapter: true
+    pooling: [rollout, mean, cls]
+    method: null  # gaft_<adapter name>
+    run: null  # --model.run N: the Stage-1 seed
+    out_dir: runs/probe/{method}/run{run}
+    cache_dir: runs/cache/features
+    protocol:
+      repetitions: 50
+      seed: 0
+      folds: 5
+      beta: 2.0
+      normal_split_by: frame
+      chunk: 10
+      probe:
+        lr: 0.01
+        steps: 300
+        weight_decay: 0.0
+        alpha: 0.75
+        gamma: 2.0
+      tensorboard: true
+      progress: true
+data:
+  class_path: gaft.data.hazard_datamodule.HazardDataModule
+  init_args:
+    root: null  # --data.root HAZARD_DIR
+    batch_size: 32
+    num_workers: 4
+    variants: 20
+    augment_seed: 0
+    size: 224
+    crop: 448

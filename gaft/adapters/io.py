@@ -1,0 +1,235 @@
+"""Adapter files: the trained adapter alone, as Stage 2 loads it.
+
+``NAME.safetensors`` holds the adapter parameters (keys relative to the backbone, as in
+:meth:`Adapter.state_dict`); ``NAME.json`` beside it says how to rebuild it and what it was trained on::
+
+    {"format": "gaft-adapter", "version": 1,
+     "adapter": {"name": "lora_qkv_mlp", "init_args": {...}},        # or "class_path" for a plugin class
+     "num_parameters": 2064384,
+     "backbone": {"name": "dinov2_vits14", "weights": "dinov2_vits14_pretrain.pth", "weights_sha256": "...",
+                  "architecture": {"patch_size": 14, "embed_dim": 384, "depth": 12, "num_heads": 6, "img_size": 224}},
+     "training": {...}}                                                 # free-form: step, epoch, val loss
+
+The same JSON is stored in the safetensors header (metadata key ``gaft``), so a file that travels
+alone still loads. Both files are written atomically. :func:`load_adapter` refuses a file whose
+backbone or adapter config differs from what the caller asks for, and says which keys differ.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Mapping
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+from safetensors import SafetensorError
+from safetensors.torch import load as load_safetensors_bytes
+from safetensors.torch import save as save_safetensors_bytes
+
+from gaft.adapters.base import Adapter
+from gaft.backbone import PRESETS, BackboneConfig
+
+FORMAT = "gaft-adapter"
+VERSION = 1
+METADATA_KEY = "gaft"
+ARCHITECTURE_KEYS = ("patch_size", "embed_dim", "depth", "num_heads", "img_size")
+
+
+class AdapterMismatchError(ValueError):
+    """An adapter file does not fit the backbone or adapter config it is loaded into."""
+
+
+def json_path(path: str | os.PathLike) -> Path:
+    """The JSON record beside an adapter file (``x.safetensors`` → ``x.json``)."""
+    return Path(path).with_suffix(".json")
+
+
+def backbone_record(config: BackboneConfig, weights_sha256: str | None = None) -> dict[str, Any]:
+    """What identifies a backbone: preset, weights file, sha256 of its values, resolved architecture."""
+    if config.name not in PRESETS:
+        raise ValueError(f"unknown backbone {config.name!r}; known backbones: {', '.join(sorted(PRESETS))}")
+    sizes = {**PRESETS[config.name], **{k: v for k, v in asdict(config).items() if k in ARCHITECTURE_KEYS and v}}
+    return {
+        "name": config.name,
+        "weights": Path(config.weights).name if config.weights else None,
+        "weights_sha256": weights_sha256 if weights_sha256 is not None else config.weights_hash(),
+        "architecture": {key: sizes[key] for key in ARCHITECTURE_KEYS},
+    }
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def save_adapter(
+    path: str | os.PathLike,
+    adapter: Adapter,
+    backbone: BackboneConfig,
+    *,
+    weights_sha256: str | None = None,
+    training: Mapping[str, Any] | None = None,
+) -> Path:
+    """Write ``path`` (.safetensors) and its JSON record; returns the safetensors path.
+
+    Args:
+        adapter: an injected adapter (its parameters are what is saved).
+        backbone: the config of the backbone it is injected in.
+        weights_sha256: the backbone's hash when already known (hashing a weights file reads it whole).
+        training: free-form facts recorded under ``"training"`` (step, epoch, losses).
+    """
+    path = Path(path)
+    if path.suffix != ".safetensors":
+        raise ValueError(f"adapter file {path} must end with .safetensors")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    record = {
+        "format": FORMAT,
+        "version": VERSION,
+        "adapter": adapter.config(),
+        "num_parameters": adapter.num_parameters(),
+        "backbone": backbone_record(backbone, weights_sha256),
+        "training": dict(training or {}),
+    }
+    text = json.dumps(record, indent=2, default=str)
+    tensors = {name: value.detach().cpu().contiguous() for name, value in adapter.state_dict().items()}
+    _atomic_write(path, save_safetensors_bytes(tensors, metadata={METADATA_KEY: text}))
+    _atomic_write(json_path(path), (text + "\n").encode())
+    return path
+
+
+def _read(path: Path) -> tuple[dict, dict]:
+    if not path.is_file():
+        raise FileNotFoundError(f"adapter file {path} does not exist")
+    data = path.read_bytes()
+    try:
+        tensors = load_safetensors_bytes(data)
+    except (SafetensorError, ValueError) as exc:
+        raise AdapterMismatchError(f"adapter file {path} is not a readable safetensors file: {exc}") from exc
+    side = json_path(path)
+    try:
+        if side.is_file():
+            record, source = json.loads(side.read_text()), side
+        else:
+            header_len = int.from_bytes(data[:8], "little")
+            header = json.loads(data[8 : 8 + header_len])
+            record, source = json.loads(header.get("__metadata__", {}).get(METADATA_KEY, "null")), path
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise AdapterMismatchError(f"adapter record of {path} is not valid JSON: {exc}") from exc
+    if not isinstance(record, dict) or record.get("format") != FORMAT:
+        raise AdapterMismatchError(f"{source} is not a gaft adapter record (expected \"format\": \"{FORMAT}\"; "
+                                   f"write adapter files with gaft.adapters.io.save_adapter)")
+    if record.get("version") != VERSION:
+        raise AdapterMismatchError(f"{source}: adapter record version {record.get('version')!r}, this gaft reads "
+                                   f"version {VERSION}")
+    for key in ("adapter", "backbone"):
+        if not isinstance(record.get(key), dict):
+            raise AdapterMismatchError(f"{source}: key {key!r} is missing or not an object")
+    return record, tensors
+
+
+def read_adapter_record(path: str | os.PathLike) -> dict[str, Any]:
+    """The JSON record of an adapter file (from ``x.json``, else from the safetensors header)."""
+    return _read(Path(path))[0]
+
+
+def _flat(value: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(value, Mapping):
+        out: dict[str, Any] = {}
+        for key, item in value.items():
+            out.update(_flat(item, f"{prefix}{key}."))
+        return out
+    return {prefix[:-1]: list(value) if isinstance(value, tuple) else value}
+
+
+def _differences(saved: Mapping, wanted: Mapping) -> list[str]:
+    a, b = _flat(saved), _flat(wanted)
+    missing = "<not set>"
+    return [f"{key}: {a.get(key, missing)!r} in the file, {b.get(key, missing)!r} here"
+            for key in sorted(set(a) | set(b)) if a.get(key, missing) != b.get(key, missing)]
+
+
+def _adapter_spec(adapter: Adapter | Mapping[str, Any]) -> dict[str, Any]:
+    from gaft.registry import ADAPTERS
+
+    if isinstance(adapter, Adapter):
+        return adapter.config()
+    spec = dict(adapter)
+    if "class_path" in spec and "name" not in spec:
+        # a registered class given by path compares equal to its registry name
+        cls = ADAPTERS.build({"class_path": spec["class_path"], "init_args": spec.get("init_args") or {}})
+        return cls.config()
+    return ADAPTERS.build(spec).config()
+
+
+def check_adapter_record(record: Mapping[str, Any], backbone: BackboneConfig,
+                         adapter: Adapter | Mapping[str, Any] | None = None, *, source: str = "adapter file",
+                         weights_sha256: str | None = None, check_weights: bool = True) -> None:
+    """Raise :class:`AdapterMismatchError` naming every key where ``record`` differs from what is asked for."""
+    problems = []
+    wanted_backbone = backbone_record(backbone, weights_sha256 if check_weights else "<unchecked>")
+    saved_backbone = dict(record["backbone"])
+    if not check_weights:
+        saved_backbone["weights_sha256"] = "<unchecked>"
+    saved_backbone.pop("weights", None)  # a file name is a hint; the hash is the identity
+    wanted_backbone.pop("weights")
+    problems += [f"backbone.{line}" for line in _differences(saved_backbone, wanted_backbone)]
+    if adapter is not None:
+        problems += [f"adapter.{line}" for line in _differences(record["adapter"], _adapter_spec(adapter))]
+    if problems:
+        trained_on = record["backbone"].get("weights") or "random init"
+        raise AdapterMismatchError(
+            f"{source} does not fit (trained on backbone {record['backbone'].get('name')!r} with weights "
+            f"{trained_on}); what differs:\n  " + "\n  ".join(problems)
+        )
+
+
+def load_adapter(
+    path: str | os.PathLike,
+    backbone: BackboneConfig,
+    adapter: Adapter | Mapping[str, Any] | None = None,
+    *,
+    device: str | None = None,
+    check_weights: bool = True,
+) -> Adapter:
+    """Build ``backbone``, inject the adapter recorded in ``path`` and load its parameters.
+
+    Args:
+        path: the ``.safetensors`` file written by :func:`save_adapter`.
+        backbone: the backbone to load into; its preset, architecture and weights hash must match the record.
+        adapter: optional adapter config the caller expects (an :class:`Adapter` or a spec
+            ``{"name" | "class_path": ..., "init_args": {...}}``); when given it must match the record.
+        check_weights: compare the sha256 of the backbone's weights (turn off only to study a transfer on purpose).
+
+    Returns:
+        The injected adapter; ``adapter.backbone`` is the backbone with the trained adapter in place.
+    """
+    from gaft.registry import ADAPTERS
+
+    path = Path(path)
+    record, tensors = _read(path)
+    check_adapter_record(record, backbone, adapter, source=f"adapter file {path}", check_weights=check_weights)
+    built = ADAPTERS.build(record["adapter"])
+    model = built.inject(backbone.build(device=device))
+    own = dict(built.named_parameters())
+    missing, unexpected = sorted(set(own) - set(tensors)), sorted(set(tensors) - set(own))
+    shapes = [f"{key}: {list(tensors[key].shape)} in the file, {list(own[key].shape)} here"
+              for key in sorted(set(own) & set(tensors)) if tensors[key].shape != own[key].shape]
+    if missing or unexpected or shapes:
+        lines = ([f"missing in the file: {', '.join(missing[:6])}{' ...' if len(missing) > 6 else ''}"] if missing
+                 else []) + ([f"not in the adapter: {', '.join(unexpected[:6])}"
+                              f"{' ...' if len(unexpected) > 6 else ''}"] if unexpected else []) + shapes
+        raise AdapterMismatchError(f"adapter file {path}: parameters do not fit "
+                                   f"{record['adapter'].get('name') or record['adapter'].get('class_path')} on "
+                                   f"{backbone.name}:\n  " + "\n  ".join(lines))
+    built.load_state_dict(tensors)
+    del model
+    return built

@@ -1,0 +1,313 @@
+"""Stage 1 data: RGB-D traversal frames with their geometric prior, as a LightningDataModule.
+
+Each item is one frame after the shared preprocessing (SPEC §3) with its prior (SPEC §4)::
+
+    {"image": [3, S, S] float32 normalised RGB, "prior": [S, S] M*, "valid": [S, S] W_valid,
+     "ok": bool, "frame_id": str, "reason": str}
+
+The prior is computed in the loader workers (``prior_cache: null``) or read from the output folder of
+``gaft prior`` (``prior_cache: DIR``); a folder whose ``prior.json`` records other prior parameters
+or other preprocessing is refused. A frame whose prior failed, or whose files cannot be read, stays
+in its batch with ``ok = False`` and W_valid ≡ 0: the Stage 1 module leaves it out of the loss and
+counts it (by ``reason``) in the log, so a bad frame never stops an epoch.
+
+Splits: whole sequences go to validation (``val_frac`` of them, drawn with ``split_seed``); frames
+without a sequence are each their own group. Training order: a permutation per epoch drawn from
+(``shuffle_seed``, epoch), cut into *global* batches of ``batch_size × world size``; rank r takes
+slice r of each, so DDP on n processes sees the batches one process sees with ``n × batch_size``.
+The last incomplete global batch of an epoch is dropped (which frames that is changes every epoch).
+The position inside the epoch is part of Lightning checkpoints, so a run resumed from a mid-epoch
+``last.ckpt`` sees exactly the batches an uninterrupted run sees.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import warnings
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import lightning.pytorch as pl
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset, DistributedSampler, default_collate
+
+from gaft.data.preprocess import normalize_rgb, preprocess
+from gaft.data.rgbd import MANIFEST, DatasetError, FrameError, TraversalSet
+from gaft.priors.cache import cache_record, differing_keys, prior_file, read_prior, read_record
+from gaft.priors.variants import GeometricPrior, compute_prior, limit_blas_threads
+
+log = logging.getLogger(__name__)
+
+NOT_IN_CACHE = "not_in_cache"
+PRIOR_FAILED = "prior_failed"  # a cached frame whose W_valid is all zero (the cache keeps no reason per frame)
+UNEXPECTED = "unexpected_error"
+
+
+def split_by_sequence(sequences: Sequence[str], frame_ids: Sequence[str], val_frac: float,
+                      seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Frame indices ``(train, val)``: ``round(val_frac × groups)`` whole groups (at least one) go to val.
+
+    A group is a sequence; a frame with an empty sequence is a group of its own. ``val_frac = 0``
+    puts everything in training. The draw depends only on the sorted group names and ``seed``.
+    """
+    if not 0.0 <= val_frac < 1.0:
+        raise ValueError(f"val_frac must be in [0, 1), got {val_frac}")
+    groups = np.array([s if s else f"\0frame:{f}" for s, f in zip(sequences, frame_ids)])
+    names = np.unique(groups)  # sorted
+    everything = np.arange(len(groups))
+    if val_frac == 0.0:
+        return everything, everything[:0]
+    if len(names) < 2:
+        raise DatasetError(f"val_frac={val_frac} needs at least 2 sequences to hold whole sequences out, the set has "
+                           f"{len(names)}; add a 'sequence' column to the manifest or set val_frac: 0")
+    n_val = min(len(names) - 1, max(1, round(val_frac * len(names))))
+    held_out = np.random.default_rng(seed).choice(names, size=n_val, replace=False)
+    is_val = np.isin(groups, held_out)
+    return everything[~is_val], everything[is_val]
+
+
+class GlobalBatchSampler(DistributedSampler):
+    """Seeded per-epoch order, cut into global batches; this rank's slice of each; resumable mid-epoch.
+
+    A ``DistributedSampler`` subclass only so that Lightning keeps it under DDP instead of wrapping
+    it in another distributed sampler; it shards by itself.
+    """
+
+    def __init__(self, size: int, batch_size: int, num_replicas: int = 1, rank: int = 0, seed: int = 0) -> None:
+        super().__init__(range(size), num_replicas=num_replicas, rank=rank, shuffle=True, seed=seed, drop_last=True)
+        self.size, self.batch_size = size, batch_size
+        self.num_batches = size // (batch_size * num_replicas)
+        self._skip: tuple[int, int] | None = None  # (epoch, batches already consumed in it)
+
+    def resume(self, epoch: int, batches_done: int) -> None:
+        """Start at epoch ``epoch`` after ``batches_done`` of its batches (applied to one iteration)."""
+        self.set_epoch(epoch)
+        self._skip = (epoch, batches_done)
+
+    def order(self, epoch: int) -> np.ndarray:
+        """This rank's indices for ``epoch``: ``[num_batches × batch_size]``, batch after batch."""
+        perm = np.random.default_rng([self.seed, epoch]).permutation(self.size)
+        used = self.num_batches * self.batch_size * self.num_replicas
+        return perm[:used].reshape(self.num_batches, self.num_replicas, self.batch_size)[:, self.rank].reshape(-1)
+
+    def __iter__(self) -> Iterator[int]:
+        order = self.order(self.epoch)
+        if self._skip is not None and self._skip[0] == self.epoch:
+            order = order[self._skip[1] * self.batch_size :]
+        self._skip = None
+        return iter(order.tolist())
+
+    def __len__(self) -> int:
+        return self.num_batches * self.batch_size
+
+
+class TraversalDataset(Dataset):
+    """Frames ``indices`` of a :class:`TraversalSet` with their prior (computed, or read from a cache)."""
+
+    def __init__(self, traversal: TraversalSet, indices: Sequence[int], prior: GeometricPrior,
+                 prior_cache: str | os.PathLike | None = None, size: int = 224, crop: int = 448) -> None:
+        self.traversal = traversal
+        self.indices = [int(i) for i in indices]
+        self.prior = prior
+        self.prior_cache = None if prior_cache is None else Path(prior_cache)
+        self.size, self.crop = size, crop
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def frame_id(self, item: int) -> str:
+        return self.traversal.frame_ids[self.indices[item]]
+
+    def _empty(self, frame_id: str, reason: str) -> dict[str, Any]:
+        s = self.size
+        return {"image": torch.zeros(3, s, s), "prior": torch.zeros(s, s), "valid": torch.zeros(s, s),
+                "ok": False, "frame_id": frame_id, "reason": reason}
+
+    def __getitem__(self, item: int) -> dict[str, Any]:
+        index = self.indices[item]
+        frame_id = self.traversal.frame_ids[index]
+        try:
+            frame = self.traversal.frame(index)
+            if self.prior_cache is None:
+                pre, result = compute_prior(self.prior, frame.rgb, frame.depth, frame.intrinsics, frame_id,
+                                            size=self.size, crop=self.crop)
+                prior, valid, reason = result.prior, result.valid, result.failure or ""
+            else:
+                pre = preprocess(frame.rgb, None, None, size=self.size, crop=self.crop)
+                if not prior_file(self.prior_cache, frame_id).is_file():
+                    return self._empty(frame_id, NOT_IN_CACHE)
+                prior, valid = read_prior(self.prior_cache, frame_id, self.size)
+                reason = "" if valid.any() else PRIOR_FAILED
+        except FrameError as exc:
+            return self._empty(frame_id, exc.reason)
+        except Exception as exc:  # a frame no reader anticipated is counted, not fatal (SPEC §4)
+            warnings.warn(f"{self.traversal.location(index)}: {type(exc).__name__}: {exc}", stacklevel=1)
+            return self._empty(frame_id, UNEXPECTED)
+        ok = not reason
+        return {
+            "image": torch.from_numpy(normalize_rgb(pre.rgb)),
+            "prior": torch.from_numpy(np.ascontiguousarray(prior, dtype=np.float32)),
+            "valid": torch.from_numpy(np.ascontiguousarray(valid, dtype=np.float32) if ok
+                                      else np.zeros_like(valid, dtype=np.float32)),
+            "ok": ok,
+            "frame_id": frame_id,
+            "reason": reason,
+        }
+
+
+def _worker_init(_: int) -> None:
+    limit_blas_threads(1)  # the prior's small matrix products; many workers would oversubscribe the cores
+    torch.set_num_threads(1)
+
+
+class ForEntDataModule(pl.LightningDataModule):
+    """RGB-D traversal set → Stage 1 batches (see the module docstring for splits, order and failures).
+
+    Args:
+        root: traversal set folder (holds ``manifest.csv`` and the camera files).
+        prior: the geometric prior (a registered variant, e.g. ``gaft.priors.Proximity``).
+        batch_size: frames per process and step (the global batch is this × number of processes).
+        val_frac: fraction of sequences held out for validation.
+        split_seed: seed of the held-out sequences (kept apart from the training seed, so every run of
+            a study validates on the same frames).
+        prior_cache: output folder of ``gaft prior`` to read M* from; ``None`` computes it in the workers.
+        shuffle_seed: seed of the training order; ``None`` takes ``--seed_everything`` (0 without it).
+        num_workers: loader processes.
+        size, crop: preprocessing (SPEC §3); ``size`` must equal the backbone's image size.
+        manifest: manifest file name inside ``root``.
+        pin_memory: pin host memory (for GPU runs).
+    """
+
+    def __init__(self, root: str, prior: GeometricPrior, batch_size: int, val_frac: float, split_seed: int,
+                 prior_cache: str | None = None, shuffle_seed: int | None = None, num_workers: int = 0,
+                 size: int = 224, crop: int = 448, manifest: str = MANIFEST, pin_memory: bool = False) -> None:
+        super().__init__()
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        self.root, self.prior, self.prior_cache = root, prior, prior_cache
+        self.batch_size, self.val_frac, self.split_seed = int(batch_size), float(val_frac), int(split_seed)
+        self.shuffle_seed, self.num_workers = shuffle_seed, int(num_workers)
+        self.size, self.crop, self.manifest, self.pin_memory = int(size), int(crop), manifest, pin_memory
+        self.traversal: TraversalSet | None = None
+        self.train_set: TraversalDataset | None = None
+        self.val_set: TraversalDataset | None = None
+        self._resume: dict[str, int] | None = None
+        self._sampler: GlobalBatchSampler | None = None
+        self.save_hyperparameters({
+            "root": str(root), "prior": prior.params(), "prior_cache": prior_cache, "batch_size": self.batch_size,
+            "val_frac": self.val_frac, "split_seed": self.split_seed, "shuffle_seed": shuffle_seed,
+            "size": self.size, "crop": self.crop,
+        })
+
+    # setup ------------------------------------------------------------------------------------
+    def check_cache(self) -> None:
+        """Refuse a ``gaft prior`` folder made with other prior parameters or preprocessing."""
+        cache = Path(self.prior_cache)
+        if not cache.is_dir():
+            raise DatasetError(f"prior_cache {cache} is not a folder (make one with 'gaft prior --data {self.root} "
+                               f"--out {cache}')")
+        saved = read_record(cache)
+        if saved is None:
+            raise DatasetError(f"prior_cache {cache} has no prior.json: not an output folder of 'gaft prior'")
+        wanted = cache_record(self.prior.params(), self.size, self.crop)
+        if saved != wanted:
+            keys = differing_keys(saved, wanted)
+            flat_saved, flat_wanted = _flatten(saved), _flatten(wanted)
+            details = "; ".join(f"{k}: {flat_saved.get(k, '<missing>')!r} in the cache, "
+                                f"{flat_wanted.get(k, '<missing>')!r} in the config" for k in keys)
+            raise DatasetError(f"prior_cache {cache / 'prior.json'} was made with other parameters ({details}); "
+                               "refusing to train on a stale prior. Point prior_cache at a matching folder, rerun "
+                               "'gaft prior' with these parameters, or set prior_cache: null to compute it on the fly.")
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.traversal is not None:
+            return
+        if self.prior_cache is not None:
+            self.check_cache()
+        traversal = TraversalSet(self.root, manifest=self.manifest)
+        train, val = split_by_sequence(traversal.sequences, traversal.frame_ids, self.val_frac, self.split_seed)
+        if self.prior_cache is not None:
+            missing = sum(not prior_file(self.prior_cache, f).is_file() for f in traversal.frame_ids)
+            if missing == len(traversal):
+                raise DatasetError(f"prior_cache {self.prior_cache} holds no frame of {traversal.manifest_path}; "
+                                   "run 'gaft prior' first")
+            if missing:
+                log.warning("%d of %d frames have no prior in %s (unreadable when 'gaft prior' ran?); they are "
+                            "excluded from the loss and counted as %r", missing, len(traversal), self.prior_cache,
+                            NOT_IN_CACHE)
+        self.train_set = TraversalDataset(traversal, train, self.prior, self.prior_cache, self.size, self.crop)
+        self.val_set = TraversalDataset(traversal, val, self.prior, self.prior_cache, self.size, self.crop)
+        self.traversal = traversal
+        n_seq = len({s for s in traversal.sequences if s})
+        log.info("traversal set %s: %d frames (%d sequences); %d train, %d validation frames; prior %s (%s)",
+                 self.root, len(traversal), n_seq, len(train), len(val), self.prior.name,
+                 f"from {self.prior_cache}" if self.prior_cache else "computed in the loader workers")
+
+    # loaders ----------------------------------------------------------------------------------
+    def _world(self) -> tuple[int, int]:
+        trainer = self.trainer
+        return (trainer.world_size, trainer.global_rank) if trainer is not None else (1, 0)
+
+    def _seed(self) -> int:
+        if self.shuffle_seed is not None:
+            return int(self.shuffle_seed)
+        return int(os.environ.get("PL_GLOBAL_SEED", 0))
+
+    def _loader(self, dataset: Dataset, **kwargs: Any) -> DataLoader:
+        pin = self.pin_memory and torch.cuda.is_available()
+        return DataLoader(dataset, batch_size=self.batch_size, num_workers=self.num_workers, pin_memory=pin,
+                          worker_init_fn=_worker_init if self.num_workers else None, collate_fn=default_collate,
+                          **kwargs)
+
+    def train_dataloader(self) -> DataLoader:
+        self.setup("fit")
+        world, rank = self._world()
+        sampler = GlobalBatchSampler(len(self.train_set), self.batch_size, world, rank, self._seed())
+        if sampler.num_batches == 0:
+            raise DatasetError(f"the training split of {self.root} has {len(self.train_set)} frames, fewer than one "
+                               f"global batch ({self.batch_size} × {world} processes)")
+        if self._resume is not None:
+            sampler.resume(self._resume["epoch"], self._resume["batches_done"])
+            self._resume = None
+        self._sampler = sampler
+        return self._loader(self.train_set, sampler=sampler)
+
+    def val_dataloader(self) -> DataLoader | list:
+        self.setup("validate")
+        return self._loader(self.val_set, shuffle=False) if len(self.val_set) else []
+
+    def preview_batch(self, count: int) -> dict[str, Any] | None:
+        """A fixed batch of the first ``count`` validation frames (training frames when there is no split)."""
+        self.setup("fit")
+        dataset = self.val_set if len(self.val_set) else self.train_set
+        if count < 1 or not len(dataset):
+            return None
+        return default_collate([dataset[i] for i in range(min(count, len(dataset)))])
+
+    # resumable position in the epoch ----------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        trainer = self.trainer
+        if trainer is None:
+            return {}
+        return {"epoch": trainer.current_epoch,
+                "batches_done": trainer.fit_loop.epoch_loop.batch_progress.current.processed}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        if state_dict:
+            self._resume = {"epoch": int(state_dict["epoch"]), "batches_done": int(state_dict["batches_done"])}
+
+
+def _flatten(record: dict, prefix: str = "") -> dict:
+    out = {}
+    for key, value in record.items():
+        if isinstance(value, dict):
+            out.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+__all__ = ["ForEntDataModule", "GlobalBatchSampler", "TraversalDataset", "split_by_sequence"]

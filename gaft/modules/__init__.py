@@ -1,0 +1,15 @@
+"""LightningModules (layer 4): Stage 1 geo-anchored adaptation, and its losses as pure functions."""
+
+from gaft.modules.callbacks import AdapterCheckpoint, adapter_path
+from gaft.modules.losses import geo_loss, kl_loss, warmup_cosine
+from gaft.modules.stage1 import GeoAnchoredAdaptation, NonFiniteLossError
+
+__all__ = [
+    "AdapterCheckpoint",
+    "GeoAnchoredAdaptation",
+    "NonFiniteLossError",
+    "adapter_path",
+    "geo_loss",
+    "kl_loss",
+    "warmup_cosine",
+]

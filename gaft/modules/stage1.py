@@ -1,0 +1,297 @@
+"""Stage 1, geo-anchored adaptation (SPEC §8): LoRA-style adapters trained so that the rollout R matches M*.
+
+L = L_geo + β_kl·L_KL. The frozen reference is the same backbone with its adapters switched off, run
+under ``no_grad`` with fused attention; the adapted pass returns the per-block attention for the
+rollout. Only adapter parameters are optimised (AdamW, linear warm-up then cosine). Every default
+of the paper lives in ``configs/gaft/*.yaml``, not here.
+
+Lightning checkpoints hold only the adapter parameters (plus the optimiser and loop state) and the
+sha256 of the backbone's weights; resuming rebuilds the backbone from its config and refuses other
+weights. :class:`gaft.modules.callbacks.AdapterCheckpoint` writes the adapter beside each checkpoint
+as safetensors + JSON for Stage 2.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import Counter
+from dataclasses import asdict
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import lightning.pytorch as pl
+import numpy as np
+import torch
+from lightning.pytorch.utilities import rank_zero_info
+from torch import Tensor
+from torch.optim.lr_scheduler import LambdaLR
+
+from gaft.adapters.base import Adapter
+from gaft.adapters.io import backbone_record, save_adapter
+from gaft.backbone import BackboneConfig, attention_rollout
+from gaft.modules.losses import geo_loss, kl_loss, warmup_cosine
+
+log = logging.getLogger(__name__)
+
+
+class NonFiniteLossError(FloatingPointError):
+    """The Stage 1 loss became NaN or infinite; the message names the step and the batch's frames."""
+
+
+class GeoAnchoredAdaptation(pl.LightningModule):
+    """Geo-anchored adaptation of a frozen ViT (paper Eqs. 3-5).
+
+    Args:
+        backbone: the ViT (preset, weights file, size overrides); built once, frozen.
+        adapter: the adapter to train, e.g. ``class_path: gaft.adapters.LoRAQKVMLP`` with ``init_args``.
+        beta_kl: weight of L_KL.
+        lr: AdamW learning rate (peak, after warm-up).
+        weight_decay: AdamW weight decay (adapter parameters are the only ones optimised).
+        warmup_frac: fraction of the optimiser steps spent in linear warm-up.
+        min_lr_frac: learning rate at the end of the cosine, as a fraction of ``lr``.
+        betas: AdamW betas.
+        preview_every_n_steps: every N optimiser steps, log the image grid RGB | M* | R of a fixed set of
+            validation frames to TensorBoard (0: never).
+        preview_frames: how many frames the grid shows.
+    """
+
+    def __init__(
+        self,
+        backbone: BackboneConfig,
+        adapter: Adapter,
+        beta_kl: float,
+        lr: float,
+        weight_decay: float,
+        warmup_frac: float,
+        min_lr_frac: float = 0.0,
+        betas: tuple[float, float] = (0.9, 0.999),
+        preview_every_n_steps: int = 0,
+        preview_frames: int = 4,
+    ) -> None:
+        super().__init__()
+        if not isinstance(backbone, BackboneConfig):
+            raise TypeError(f"backbone must be a gaft.backbone.BackboneConfig, got {type(backbone).__name__}")
+        if not isinstance(adapter, Adapter):
+            raise TypeError(f"adapter must be a gaft.adapters.base.Adapter (class_path + init_args), got "
+                            f"{type(adapter).__name__}")
+        for key, value, ok, expected in (
+            ("beta_kl", beta_kl, beta_kl >= 0, ">= 0"),
+            ("lr", lr, lr > 0, "> 0"),
+            ("weight_decay", weight_decay, weight_decay >= 0, ">= 0"),
+            ("warmup_frac", warmup_frac, 0 <= warmup_frac < 1, "in [0, 1)"),
+            ("min_lr_frac", min_lr_frac, 0 <= min_lr_frac <= 1, "in [0, 1]"),
+            ("preview_every_n_steps", preview_every_n_steps, preview_every_n_steps >= 0, ">= 0"),
+        ):
+            if not ok or (isinstance(value, float) and not math.isfinite(value)):
+                raise ValueError(f"model.{key} must be {expected}, got {value!r}")
+        self.backbone_config = backbone
+        self.backbone = backbone.build()
+        self.adapter = adapter.inject(self.backbone)
+        self.beta_kl, self.lr, self.weight_decay = float(beta_kl), float(lr), float(weight_decay)
+        self.warmup_frac, self.min_lr_frac, self.betas = float(warmup_frac), float(min_lr_frac), tuple(betas)
+        self.preview_every_n_steps, self.preview_frames = int(preview_every_n_steps), int(preview_frames)
+        self._weights_sha256: str | None = None
+        self._preview: dict[str, Any] | None = None
+        self._excluded: Counter[str] = Counter()
+        self._seen = 0
+        # recorded as plain values: the adapter object references the backbone and must not be pickled
+        self.save_hyperparameters({
+            "backbone": asdict(backbone), "adapter": adapter.config(), "adapter_parameters": adapter.num_parameters(),
+            "beta_kl": self.beta_kl, "lr": self.lr, "weight_decay": self.weight_decay, "warmup_frac": self.warmup_frac,
+            "min_lr_frac": self.min_lr_frac, "betas": list(self.betas),
+            "preview_every_n_steps": self.preview_every_n_steps, "preview_frames": self.preview_frames,
+        })
+
+    # identity ---------------------------------------------------------------------------------
+    @property
+    def weights_sha256(self) -> str:
+        """sha256 of the backbone's weights file (of its config for a random init), computed once."""
+        if self._weights_sha256 is None:
+            self._weights_sha256 = self.backbone_config.weights_hash()
+        return self._weights_sha256
+
+    # losses -----------------------------------------------------------------------------------
+    def rollout(self, images: Tensor, out_size: tuple[int, int]) -> tuple[Tensor, Tensor]:
+        """Adapted pass with attention: ``(cls [B, D], R [B, *out_size])``."""
+        out = self.backbone(images, return_attention=True)
+        _, R = attention_rollout(out.attentions, out.num_prefix_tokens, self.backbone.grid_size, out_size=out_size)
+        return out.cls, R
+
+    def compute_losses(self, batch: dict[str, Any]) -> dict[str, Tensor]:
+        """``loss``, ``loss_geo``, ``loss_kl``, ``geo_images`` of a batch, and ``R [B, H, W]``.
+
+        Frames with ``ok = False`` (failed prior, unreadable files) are left out of both terms.
+        """
+        images, prior = batch["image"], batch["prior"]  # [B, 3, S, S], [B, S, S]
+        ok = batch["ok"].to(torch.bool)  # [B]
+        valid = batch["valid"] * ok[:, None, None]
+        with torch.no_grad(), self.adapter.disabled():
+            z_frozen = self.backbone(images).cls  # [B, D], fused attention
+        z_adapt, R = self.rollout(images, tuple(prior.shape[-2:]))
+        loss_geo, geo_images = geo_loss(R, prior, valid)
+        loss_kl = kl_loss(z_frozen, z_adapt, ok)
+        return {"loss": loss_geo + self.beta_kl * loss_kl, "loss_geo": loss_geo, "loss_kl": loss_kl,
+                "geo_images": geo_images, "R": R}
+
+    def _check_finite(self, losses: dict[str, Tensor], batch: dict[str, Any], batch_idx: int) -> None:
+        finite = bool(torch.isfinite(losses["loss"]).item())
+        if self._trainer is not None:  # every rank stops together, so none waits forever in an all-reduce
+            finite = self.trainer.strategy.reduce_boolean_decision(finite, all=True)
+        if not finite:
+            values = ", ".join(f"{k}={losses[k].item():.6g}" for k in ("loss", "loss_geo", "loss_kl"))
+            frames = ", ".join(map(str, batch.get("frame_id", []))) or "unknown"
+            where = f"step {self.global_step} (epoch {self.current_epoch}, batch {batch_idx}"
+            where += f", rank {self.global_rank})" if self._trainer is not None and self.trainer.world_size > 1 else ")"
+            raise NonFiniteLossError(f"non-finite Stage 1 loss at {where}: {values}; frames of the batch: {frames}")
+
+    def _log_losses(self, stage: str, losses: dict[str, Tensor], batch_size: int) -> None:
+        for key in ("loss", "loss_geo", "loss_kl"):
+            self.log(f"{stage}/{key}", losses[key].detach(), on_step=stage == "train", on_epoch=True,
+                     prog_bar=key == "loss", sync_dist=True, batch_size=batch_size)
+
+    def training_step(self, batch: dict[str, Any], batch_idx: int) -> Tensor:
+        losses = self.compute_losses(batch)
+        self._check_finite(losses, batch, batch_idx)
+        size = len(batch["ok"])
+        self._log_losses("train", losses, size)
+        self.log("train/lr", self.trainer.optimizers[0].param_groups[0]["lr"], on_step=True, on_epoch=False,
+                 batch_size=size)
+        self._count_excluded(batch)
+        return losses["loss"]
+
+    def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+        losses = self.compute_losses(batch)
+        self._log_losses("val", losses, len(batch["ok"]))
+
+    def on_validation_epoch_end(self) -> None:
+        if "val/loss" in self.trainer.callback_metrics and not self.trainer.sanity_checking:
+            self.log("hp_metric", self.trainer.callback_metrics["val/loss"], sync_dist=True)
+
+    # frames left out --------------------------------------------------------------------------
+    def _count_excluded(self, batch: dict[str, Any]) -> None:
+        ok = batch["ok"].to(torch.bool)
+        self._seen += len(ok)
+        self._excluded.update(reason for reason, good in zip(batch["reason"], ok.tolist()) if not good)
+        self.log("train/excluded_frames", float((~ok).sum()), on_step=False, on_epoch=True, reduce_fx="sum",
+                 sync_dist=True, batch_size=len(ok))
+
+    def on_train_epoch_end(self) -> None:
+        if self._excluded:
+            reasons = ", ".join(f"{k}: {v}" for k, v in sorted(self._excluded.items()))
+            rank_zero_info(f"epoch {self.current_epoch}: {sum(self._excluded.values())} of {self._seen} training "
+                           f"frames excluded from the loss on rank {self.global_rank} ({reasons})")
+        self._excluded, self._seen = Counter(), 0
+
+    # optimisation -----------------------------------------------------------------------------
+    def configure_optimizers(self) -> dict[str, Any]:
+        params = list(self.adapter.parameters())
+        optimizer = torch.optim.AdamW(params, lr=self.lr, weight_decay=self.weight_decay, betas=self.betas)
+        total = max(1, int(self.trainer.estimated_stepping_batches))
+        warmup = min(total, round(self.warmup_frac * total))
+        schedule = partial(warmup_cosine, total_steps=total, warmup_steps=warmup, min_factor=self.min_lr_frac)
+        return {"optimizer": optimizer,
+                "lr_scheduler": {"scheduler": LambdaLR(optimizer, schedule), "interval": "step", "frequency": 1}}
+
+    def on_fit_start(self) -> None:
+        datamodule = getattr(self.trainer, "datamodule", None)
+        size = getattr(datamodule, "size", None)
+        if size is not None and size != self.backbone.img_size:
+            raise ValueError(f"data.size ({size}) differs from model.backbone.img_size ({self.backbone.img_size}); "
+                             "set them equal")
+        frozen = sum(p.numel() for p in self.backbone.parameters() if not p.requires_grad)
+        rank_zero_info(f"Stage 1: {self.hparams['adapter'].get('name') or self.hparams['adapter'].get('class_path')} "
+                       f"with {self.adapter.num_parameters():,} trainable parameters on {self.backbone_config.name} "
+                       f"({frozen:,} frozen); beta_kl={self.beta_kl:g}, lr={self.lr:g}")
+
+    # checkpoints ------------------------------------------------------------------------------
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        # the frozen backbone is rebuilt from its config on resume; the hash guarantees it is the same
+        own = {name for name, _ in self.adapter.named_parameters()}
+        checkpoint["state_dict"] = {k: v for k, v in checkpoint["state_dict"].items()
+                                    if k.removeprefix("backbone.") in own}
+        checkpoint["gaft"] = {"backbone": backbone_record(self.backbone_config, self.weights_sha256),
+                              "adapter": self.hparams["adapter"]}
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        saved = checkpoint.get("gaft")
+        if saved is None:
+            raise ValueError("checkpoint was not written by GeoAnchoredAdaptation (no 'gaft' record)")
+        from gaft.adapters.io import check_adapter_record
+
+        check_adapter_record({"backbone": saved["backbone"], "adapter": saved["adapter"]}, self.backbone_config,
+                             self.hparams["adapter"], source="checkpoint", weights_sha256=self.weights_sha256)
+        own = {f"backbone.{name}" for name, _ in self.adapter.named_parameters()}
+        keys = set(checkpoint["state_dict"])
+        if keys != own:
+            raise ValueError(f"checkpoint adapter parameters differ: missing {sorted(own - keys)[:5] or 'none'}, "
+                             f"unexpected {sorted(keys - own)[:5] or 'none'}")
+        self.strict_loading = False  # the frozen backbone is not in the checkpoint by design
+
+    def export_adapter(self, path: str | Path, **training: Any) -> Path:
+        """Write the adapter alone (safetensors + JSON) for Stage 2; see :mod:`gaft.adapters.io`."""
+        facts = {"global_step": self.global_step, "epoch": self.current_epoch, **training}
+        return save_adapter(path, self.adapter, self.backbone_config, weights_sha256=self.weights_sha256,
+                            training=facts)
+
+    # TensorBoard image grid -------------------------------------------------------------------
+    def on_train_start(self) -> None:
+        if self.preview_every_n_steps and self.trainer.is_global_zero and self.global_step == 0:
+            self.log_preview()  # the frozen model's rollout, the starting point
+
+    def on_train_batch_end(self, outputs: Any, batch: Any, batch_idx: int) -> None:
+        every = self.preview_every_n_steps
+        if every and self.global_step % every == 0 and self.trainer.is_global_zero:
+            self.log_preview()
+
+    @torch.no_grad()
+    def preview_grid(self, batch: dict[str, Any]) -> Tensor:
+        """``[3, n·S, 3·S]`` float in [0, 1]: one row per frame, RGB | M* | R (upsampled)."""
+        images = batch["image"].to(self.device)
+        _, R = self.rollout(images, tuple(batch["prior"].shape[-2:]))
+        mean = torch.tensor([0.485, 0.456, 0.406], device=self.device)[:, None, None]
+        std = torch.tensor([0.229, 0.224, 0.225], device=self.device)[:, None, None]
+        rgb = (images * std + mean).clamp(0, 1)  # [n, 3, S, S]
+        prior = _colormap(batch["prior"].to(self.device))
+        rollout = _colormap(R.float())
+        rows = torch.cat([rgb, prior, rollout], dim=3)  # [n, 3, S, 3S]
+        return torch.cat(list(rows), dim=1).cpu()
+
+    def log_preview(self) -> None:
+        """Write the preview grid of the fixed validation frames to a TensorBoard logger (if any)."""
+        experiment = getattr(self.logger, "experiment", None)
+        if not hasattr(experiment, "add_image"):
+            return
+        if self._preview is None:
+            datamodule = getattr(self.trainer, "datamodule", None)
+            batch = datamodule.preview_batch(self.preview_frames) if hasattr(datamodule, "preview_batch") else None
+            if batch is None:
+                return
+            self._preview = batch
+        was_training = self.backbone.training
+        self.backbone.eval()
+        try:
+            grid = self.preview_grid(self._preview)
+        finally:
+            self.backbone.train(was_training)
+        experiment.add_image("preview/rgb|prior|rollout", grid, global_step=self.global_step)
+
+
+def _colormap(maps: Tensor) -> Tensor:
+    """``[n, H, W]`` values in [0, 1] → ``[n, 3, H, W]`` viridis colours."""
+    lut = torch.as_tensor(_viridis(), device=maps.device)  # [256, 3]
+    index = (maps.clamp(0, 1) * 255).round().long()
+    return lut[index].permute(0, 3, 1, 2)
+
+
+_LUT: np.ndarray | None = None
+
+
+def _viridis() -> np.ndarray:
+    global _LUT
+    if _LUT is None:
+        from matplotlib import colormaps
+
+        _LUT = colormaps["viridis"](np.linspace(0, 1, 256))[:, :3].astype(np.float32)
+    return _LUT

@@ -1,0 +1,104 @@
+import csv
+import hashlib
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+from stage1_fixtures import make_traversal
+from synth_fixtures import tiny_dataset
+
+from gaft.backbone import BackboneConfig
+from gaft.cli import lightning_cli
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIGS = REPO / "configs" / "gaft"
+pytestmark = [pytest.mark.filterwarnings("ignore::gaft.backbone.RandomInitWarning"),
+              pytest.mark.filterwarnings("ignore::UserWarning"),
+              pytest.mark.filterwarnings("ignore::lightning.fabric.utilities.warnings.PossibleUserWarning")]
+
+
+@pytest.fixture(scope="module")
+def traversal(tmp_path_factory):
+    return make_traversal(tmp_path_factory.mktemp("trav"), frames=10, sequences=5)
+
+
+def _printed(capsys, *args) -> dict:
+    with pytest.raises(SystemExit) as stop:
+        lightning_cli(["fit", *args, "--print_config"])
+    assert stop.value.code in (0, None)
+    return yaml.safe_load(capsys.readouterr().out)
+
+
+def test_configs_hold_the_paper_defaults(capsys):
+    config = _printed(capsys, "--config", str(CONFIGS / "qkv_mlp.yaml"), "--data.root", "DIR",
+                      "--model.backbone.weights", "FILE")
+    model, data = config["model"]["init_args"], config["data"]["init_args"]
+    assert model["adapter"]["class_path"] == "gaft.adapters.lora_qkv_mlp.LoRAQKVMLP"
+    assert model["adapter"]["init_args"] == {"r": 32, "alpha": 0.5, "alpha_mode": "absolute",
+                                             "targets": ["attn.qkv", "mlp.fc1", "mlp.fc2"]}
+    assert (model["beta_kl"], model["lr"], model["weight_decay"], model["warmup_frac"]) == (0.05, 5e-4, 0.01, 0.05)
+    assert model["backbone"]["weights"] == "FILE" and model["backbone"]["name"] == "dinov2_vits14"
+    assert (data["root"], data["batch_size"], data["val_frac"]) == ("DIR", 32, 0.05)
+    assert data["prior"]["init_args"]["lam"] == 0.3 and config["trainer"]["max_epochs"] == 10
+    qkv = _printed(capsys, "--config", str(CONFIGS / "qkv.yaml"), "--data.root", "DIR")
+    assert qkv["model"]["init_args"]["adapter"]["init_args"]["targets"] == ["attn.qkv"]
+    # an ablation file overrides one value of the adapter and keeps the rest
+    demo = _printed(capsys, "--config", str(CONFIGS / "demo.yaml"), "--model.adapter.init_args.r", "2")
+    assert demo["model"]["init_args"]["adapter"]["init_args"]["r"] == 2
+    assert demo["model"]["init_args"]["backbone"]["name"] == "tiny"
+
+
+def test_fit_as_in_the_readme(tmp_path_factory, tmp_path):
+    synth = tiny_dataset(tmp_path_factory) / "traversal"  # the synthetic forest, 3 sequences of 8 frames
+    weights = tmp_path / "tiny.pth"
+    torch.save(BackboneConfig(name="tiny").build().state_dict(), weights)
+    runs = tmp_path / "runs"
+    lightning_cli(["fit", "--config", str(CONFIGS / "qkv_mlp.yaml"), "--data.root", str(synth),
+                   "--model.backbone.weights", str(weights), "--seed_everything", "3",
+                   # CPU-test size: a tiny backbone and two steps
+                   "--model.backbone.name", "tiny", "--model.adapter.init_args.r", "4", "--data.batch_size", "2",
+                   "--data.num_workers", "0", "--data.val_frac", "0.34", "--trainer.max_epochs", "1",
+                   "--trainer.limit_train_batches", "2",
+                   "--trainer.logger.init_args.save_dir", str(runs), "--model.preview_every_n_steps", "1"])
+    run = runs / "gaft_qkv_mlp" / "version_0"
+    for name in ("best.ckpt", "last.ckpt", "best.adapter.safetensors", "best.adapter.json", "last.adapter.json"):
+        assert (run / "checkpoints" / name).is_file(), name
+    saved = yaml.safe_load((run / "config.yaml").read_text())
+    assert saved["seed_everything"] == 3 and saved["trainer"]["precision"] == "32-true"  # fp32 on the CPU
+    record = json.loads((run / "checkpoints" / "best.adapter.json").read_text())
+    assert record["backbone"]["weights_sha256"] == hashlib.sha256(weights.read_bytes()).hexdigest()
+    assert record["adapter"]["name"] == "lora_qkv_mlp" and record["adapter"]["init_args"]["r"] == 4
+    assert list(run.glob("events.out.tfevents.*"))
+
+
+def _losses(metrics: Path) -> list[float]:
+    rows = list(csv.DictReader(metrics.open()))
+    return [float(r["train/loss_step"]) for r in rows if r.get("train/loss_step")]
+
+
+def test_ddp_two_processes_matches_one_process_on_the_same_global_batch(traversal, tmp_path):
+    overlay = tmp_path / "overlay.yaml"
+    overlay.write_text(yaml.safe_dump({
+        "trainer": {"max_steps": 4, "log_every_n_steps": 1, "enable_progress_bar": False,
+                    "enable_model_summary": False, "num_sanity_val_steps": 0, "enable_checkpointing": False,
+                    "callbacks": [], "logger": {"class_path": "lightning.pytorch.loggers.CSVLogger",
+                                                "init_args": {"save_dir": str(tmp_path / "logs")}}},
+        "model": {"init_args": {"preview_every_n_steps": 0}},
+        "data": {"init_args": {"root": str(traversal), "num_workers": 0, "val_frac": 0.2}},
+    }))
+    base = ["fit", "--config", str(CONFIGS / "demo.yaml"), "--config", str(overlay)]
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    ddp = subprocess.run([sys.executable, "-m", "gaft", *base, "--data.batch_size", "2", "--trainer.devices", "2",
+                          "--trainer.strategy", "ddp", "--trainer.logger.init_args.name", "ddp"],
+                         cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert ddp.returncode == 0, ddp.stderr[-3000:]
+    lightning_cli([*base, "--data.batch_size", "4", "--trainer.logger.init_args.name", "one"])
+    two, one = (_losses(tmp_path / "logs" / name / "version_0" / "metrics.csv") for name in ("ddp", "one"))
+    assert len(one) == len(two) == 4
+    assert one[-1] < one[0]  # it trains
+    assert two == pytest.approx(one, rel=1e-4, abs=1e-6)
