@@ -16,8 +16,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from gaft.data.synth.corpus import SequenceSpec, render_sequence
-from gaft.data.synth.textures import textures
+from gaft.data.synth.corpus import SequenceSpec, build_tables, render_sequence
 
 
 def _job(args):
@@ -30,7 +29,7 @@ def _job(args):
 def bench(frames: int, workers: int, per_sequence: int = 10) -> tuple[float, float]:
     """(wall-clock frames/s, CPU ms per frame) for ``frames`` traversal frames on ``workers`` processes."""
     specs = [SequenceSpec("traversal", "traversal", i, per_sequence) for i in range(max(1, frames // per_sequence))]
-    textures()  # built once per process before the clock starts, as in a generation run (shared by fork)
+    build_tables()  # once per process before the clock starts, as in a generation run (shared by fork)
     with tempfile.TemporaryDirectory() as tmp:
         for sub in ("traversal/rgb", "traversal/depth"):
             (Path(tmp) / sub).mkdir(parents=True)

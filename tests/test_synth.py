@@ -9,8 +9,11 @@ import pytest
 from synth_fixtures import tiny_dataset
 
 from gaft.data.synth import generate, hazard_counts, hazard_plan, plane_from_pose, settings_for, write_previews
-from gaft.data.synth.corpus import SequenceSpec, render_sequence
-from gaft.data.synth.generate import counts
+from gaft.data.synth.corpus import SequenceSpec, render_sequence, sense_depth
+from gaft.data.synth.generate import VERSION, counts
+from gaft.data.synth.render import NEAR, _ground_hit, _pairs
+from gaft.data.synth.scene import Ground
+from gaft.data.synth.textures import textures
 
 
 @pytest.fixture(scope="session")
@@ -192,9 +195,9 @@ def test_resume_refuse_overwrite(tiny, tmp_path):
 def test_tiny_is_fast_enough(tiny):
     meta = json.loads((tiny / "synth.json").read_text())
     print(f"\ntiny: {meta['elapsed_s']} s, {meta['frames_per_s']} frames/s")
-    assert meta["elapsed_s"] < 60  # target < 10 s on 2 free cores; loose because test machines are shared
+    assert meta["elapsed_s"] < 40  # about 5 s on 2 free cores; loose because test machines are shared
     assert meta["counts"]["traversal"] == {"frames": 24, "sequences": 3}
-    assert meta["version"] == 1 and meta["seed"] == 0 and meta["preset"] == "tiny"
+    assert meta["version"] == VERSION == 2 and meta["seed"] == 0 and meta["preset"] == "tiny"
 
 
 def test_previews(tiny, tmp_path):
@@ -212,3 +215,79 @@ def test_cli_synth(tiny, capsys):
     assert '"preset": "tiny"' in capsys.readouterr().out
     assert main(["synth", "--out", str(tiny), "--preset", "tiny", "--seed", "9"]) == 2
     assert "refusing to write" in capsys.readouterr().err
+
+
+def test_texture_lookup_reads_the_mip_level():
+    """Texel (floor(u / texel) >> l) mod side of level l, negative coordinates included; footprint picks l."""
+    tex = textures().bark
+    rng = np.random.default_rng(0)
+    i, j = rng.integers(-3000, 3000, (2, 4000))
+    u, v = ((i + 0.5) * tex.texel).astype(np.float32), ((j + 0.5) * tex.texel).astype(np.float32)  # texel centres
+    level = rng.integers(0, tex.levels, 4000)
+    expected = np.empty(4000, np.float32)
+    for lvl in range(tex.levels):
+        side = tex.size >> lvl
+        image = tex.data[0, tex.offsets[lvl]:tex.offsets[lvl] + side * side].reshape(side, side)
+        sel = level == lvl
+        expected[sel] = image[(j[sel] >> lvl) % side, (i[sel] >> lvl) % side]
+    np.testing.assert_array_equal(tex.sample(u, v, level=level + 0.7), expected)  # the fraction is ignored
+    footprint = tex.texel * 2.0 ** level * 1.5  # between 2^l and 2^(l+1) texels: level l
+    np.testing.assert_array_equal(tex.sample(u, v, footprint), expected)
+    np.testing.assert_array_equal(tex.sample(u, v, tex.texel * 0.3), tex.sample(u, v))  # sub-texel: level 0
+    litter = textures().litter
+    rgb = litter.sample(u * 0.4, v * 0.4, level=level)
+    assert rgb.shape == (3, 4000) and rgb.dtype == np.float32 and 0 < rgb.min() and rgb.max() < 1
+
+
+def test_pairs_enumerate_rectangles():
+    rect = np.array([[2, 1, 4, 2], [-1, -1, -1, -1], [0, 0, 0, 0], [9, 3, 9, 4]])
+    pix, area = _pairs(rect, width=10)
+    assert area.tolist() == [6, 0, 1, 2]
+    assert pix.tolist() == [12, 13, 14, 22, 23, 24, 0, 39, 49]
+
+
+def test_ground_hit_plane_shortcut_and_march():
+    """Corridor rays take the exact plane hit; others march the bumps: both agree with a fine search."""
+    ground = Ground(gx=0.05, gy=-0.03, amp=np.array([0.04, 0.03]), kx=np.array([2.0, 0.7]), ky=np.array([1.1, -2.3]),
+                    phase=np.array([0.3, 1.9]))
+    origin = np.array([0.5, 0.1, 0.05 * 0.5 - 0.03 * 0.1 + 0.4])
+    # Not grazing: at a few degrees the 7 march samples can step over a bump (a far, foreshortened miss).
+    yaw, pitch = np.meshgrid(np.radians(np.linspace(-85, 85, 19)), np.radians(np.linspace(4, 40, 10)))
+    D = np.stack([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), -np.sin(pitch)]).reshape(3, -1)
+    t = _ground_hit(ground, origin, D.astype(np.float32))
+
+    def above(tt):  # height of o + t·d above the ground, float64; tt: [..., n]
+        x, y, z = (origin[i] + tt * D[i] for i in range(3))
+        return z - ground.elevation(x, y)
+
+    ts = np.linspace(NEAR, 30.0, 4001)
+    first = np.argmax(above(np.repeat(ts[:, None], D.shape[1], 1)) <= 0, axis=0)  # first sample under the ground
+    lo, hi = ts[first - 1], ts[first]
+    for _ in range(40):  # bisection to float64 precision
+        mid = 0.5 * (lo + hi)
+        under = above(mid) <= 0
+        lo, hi = np.where(under, lo, mid), np.where(under, mid, hi)
+    hit_y = origin[1] + hi * D[1]
+    ok = first > 0
+    planar, bumpy = ok & (np.abs(hit_y) < ground.flat), ok & (np.abs(hit_y) > ground.flat + ground.ramp)
+    assert planar.sum() >= 10 and bumpy.sum() >= 10
+    np.testing.assert_allclose(t[planar], hi[planar], rtol=1e-5)
+    np.testing.assert_allclose(t[bumpy], hi[bumpy], rtol=2e-3)
+
+
+def test_depth_sensor_model():
+    """σ = 1 mm + 2.5 mm·z², dropouts at depth jumps, beyond range and in the sky; one seed, one frame."""
+    z = np.full((240, 320), 2.0, np.float32)
+    z[:, 200:] = 4.0  # a 2 m depth step at column 200
+    z[:20] = np.inf  # sky
+    z[20:40] = 7.8  # beyond the 7 m range
+    mm = sense_depth(z, np.zeros(z.shape, np.int8), np.random.default_rng(3))
+    np.testing.assert_array_equal(mm, sense_depth(z, np.zeros(z.shape, np.int8), np.random.default_rng(3)))
+    assert mm.dtype == np.uint16 and (mm[:40] == 0).all()
+    assert (mm[40:, 199:201] == 0).all()  # both sides of the step
+    near = mm[40:, :190].astype(np.float64)
+    valid = near[near > 0]
+    assert 0.75 < valid.size / near.size < 0.995  # dropout blobs and speckle, not more
+    assert abs(valid.mean() - 2000) < 1.0 and 10.0 < valid.std() < 12.0  # σ = 1 + 2.5·4 = 11 mm
+    far = mm[40:, 210:].astype(np.float64)
+    assert 40.0 < far[far > 0].std() < 43.0  # σ = 1 + 2.5·16 = 41 mm

@@ -13,13 +13,22 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from gaft.data.synth import layout
-from gaft.data.synth.render import CameraModel, corners, path_shadows, project_boxes, render
+from gaft.data.synth.render import (
+    CameraModel,
+    corners,
+    path_shadows,
+    project_boxes,
+    render,
+    render_tables,
+    scene_boxes,
+)
 from gaft.data.synth.scene import Scene, camera_pose, concat_cones, pitch_roll_from_normal, plane_in_camera
 from gaft.data.synth.textures import textures
 
@@ -29,6 +38,7 @@ TRAVERSAL_CAMERA = CameraModel(fx=386.5, fy=386.5, cx=321.2, cy=238.9, width=640
 HAZARD_CAMERA = CameraModel(fx=390.0, fy=390.0, cx=238.2, cy=182.3, width=480, height=360)
 DEPTH_SCALE = 0.001  # metres per stored unit (RealSense convention)
 DEPTH_RANGE = 7.0  # metres: farther returns are invalid (0)
+NOISE_SEED = 20240612  # the depth sensor's noise table (part of the sensor model, like the textures)
 
 # The paper's hazard set: (approach runs, positive frames) per scenario, and normal frames.
 PAPER_POSITIVES = {"log": (29, 67), "protrusion": (11, 57)}
@@ -119,37 +129,62 @@ def hazard_plan(scale: float, seed: int) -> list[SequenceSpec]:
 # ---------------------------------------------------------------------------------------------- sensors
 
 
+@lru_cache(maxsize=1)
+def _depth_noise() -> np.ndarray:
+    """Standard normal draws [2048, 2048] float32 (fixed seed); frames read windows at random offsets."""
+    return np.random.default_rng(NOISE_SEED).standard_normal((2048, 2048), dtype=np.float32)
+
+
 def sense_depth(z: np.ndarray, kind: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Ideal z-depth [H, W] (inf = sky) → 16-bit millimetres with a stereo sensor's faults (0 = invalid).
 
     Noise σ = 1 mm + 2.5 mm·z² (stereo error grows with the square of range), blob-shaped dropout,
-    invalid pixels at depth discontinuities (occlusion shadows) and beyond ``DEPTH_RANGE``.
+    invalid pixels at depth discontinuities (occlusion shadows) and beyond ``DEPTH_RANGE``. The per-pixel
+    normal draws (noise, and isolated speckle dropouts where a second draw is beyond ±2.88σ, 0.4% of
+    pixels) are windows of one fixed table at offsets drawn from ``rng``: the frame's randomness costs
+    a few integers instead of two full-frame draws.
     """
     H, W = z.shape
-    valid = np.isfinite(z) & (z < DEPTH_RANGE + 0.5)
-    zz = np.where(valid, z, 0).astype(np.float32)
-    sigma = 0.001 + 0.0025 * zz * zz
-    noisy = zz + sigma * rng.standard_normal((H, W), dtype=np.float32)
+    table = _depth_noise()
+    (ny, sy), (nx, sx) = rng.integers(0, table.shape[0] - H, 2), rng.integers(0, table.shape[1] - W, 2)
+    noise, speckle = table[ny:ny + H, nx:nx + W], table[sy:sy + H, sx:sx + W]
+    valid = z < DEPTH_RANGE + 0.5  # false for inf (sky)
+    zz = np.where(valid, z, np.float32(0)).astype(np.float32)
+    noisy = zz * zz
+    noisy *= np.float32(0.0025)
+    noisy += np.float32(0.001)
+    noisy *= noise
+    noisy += zz
     valid &= (noisy < DEPTH_RANGE) & (noisy > 0.1)  # the sensor's range applies to what it measures
+    valid &= np.abs(speckle) < np.float32(2.878)
     # Dropout blobs on a quarter-resolution grid (they are tens of pixels wide), nearest-upsampled.
     ox, oy = rng.uniform(0, 512, 2)
     scale = rng.uniform(2.4, 5.6)
     v, u = np.mgrid[0:H // 4, 0:W // 4].astype(np.float32)
-    blob = textures().holes.sample(u * scale + ox, v * scale + oy)
-    blob = cv2.resize(blob.reshape(H // 4, W // 4), (W, H), interpolation=cv2.INTER_NEAREST)
-    valid &= blob < rng.uniform(0.86, 0.93)
+    blob = textures().holes.sample(u * scale + ox, v * scale + oy) < rng.uniform(0.86, 0.93)
+    valid &= cv2.resize(blob.reshape(H // 4, W // 4).view(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST) > 0
     # Stereo matching fails at occlusion boundaries: drop a pixel wherever depth jumps next to it.
-    jump = np.zeros((H, W), bool)
-    dz = np.abs(np.diff(zz, axis=1)) > 0.08 * np.maximum(zz[:, 1:], 0.3)
-    jump[:, 1:] |= dz
-    jump[:, :-1] |= dz
-    dz = np.abs(np.diff(zz, axis=0)) > 0.08 * np.maximum(zz[1:], 0.3)
-    jump[1:] |= dz
-    jump[:-1] |= dz
-    valid &= ~jump
-    valid &= rng.random((H, W), dtype=np.float32) > 0.004  # isolated speckle dropouts
-    mm = np.round(noisy * np.float32(1 / DEPTH_SCALE))
-    return np.where(valid, np.clip(mm, 1, 65535), 0).astype(np.uint16)
+    floor = np.maximum(zz, np.float32(0.3)) * np.float32(0.08)
+    jump = np.abs(zz[:, 1:] - zz[:, :-1]) > floor[:, 1:]
+    valid[:, 1:] &= ~jump
+    valid[:, :-1] &= ~jump
+    jump = np.abs(zz[1:] - zz[:-1]) > floor[1:]
+    valid[1:] &= ~jump
+    valid[:-1] &= ~jump
+    mm = noisy * np.float32(1 / DEPTH_SCALE)
+    mm += np.float32(0.5)  # round half up; the range check above keeps mm in [100, 7000]
+    mm *= valid
+    return mm.astype(np.uint16)
+
+
+def build_tables() -> None:
+    """Build every process-wide lookup table (textures, grain, tone curve, depth noise; about 0.5 s).
+
+    Called before a pool forks, so the workers share the tables instead of each building them.
+    """
+    textures()
+    render_tables()
+    _depth_noise()
 
 
 def write_png(path: Path, image: np.ndarray) -> None:
@@ -257,9 +292,9 @@ def render_sequence(out_dir: str | Path, spec: SequenceSpec, seed: int, resume: 
             done = resume and (out / "traversal" / rgb_rel).exists() and (out / "traversal" / depth_rel).exists()
             if not done and (only is None or j in only):
                 frame_rng = spec.rng(seed, j, 1)
-                rgb, z, kind = render(scene, TRAVERSAL_CAMERA, pose, frame_rng)
+                bgr, z, kind = render(scene, TRAVERSAL_CAMERA, pose, frame_rng, bgr=True)
                 write_png(out / "traversal" / depth_rel, sense_depth(z, kind, frame_rng))
-                write_png(out / "traversal" / rgb_rel, np.ascontiguousarray(rgb[..., ::-1]))
+                write_png(out / "traversal" / rgb_rel, bgr)
             n, offset = plane_in_camera(scene.ground, pose)
             pitch, roll = pitch_roll_from_normal(n)
             rows["manifest"].append((rgb_rel, depth_rel, spec.name))
@@ -272,17 +307,16 @@ def render_sequence(out_dir: str | Path, spec: SequenceSpec, seed: int, resume: 
     scenario = "" if spec.kind == "normal" else spec.kind
     hazard_corners = None
     if hazard is not None:
-        from gaft.data.synth.render import _prepare
-
-        prep = _prepare(Scene(ground=scene.ground, cones=hazard, ellipsoids=scene.ellipsoids, session=scene.session))
-        hazard_corners = prep.cone_corners.reshape(1, -1, 3)
+        box_corners, _ = scene_boxes(Scene(ground=scene.ground, cones=hazard, ellipsoids=scene.ellipsoids,
+                                           session=scene.session))
+        hazard_corners = box_corners.reshape(1, -1, 3)
     for j in range(spec.n_frames):
         stem = spec.frame_stem(j)
         rel = f"images/{stem}.png"
         pose = _pose(scene, poses, j)
         if not (resume and (out / "hazard" / rel).exists()) and (only is None or j in only):
-            rgb, _, _ = render(scene, HAZARD_CAMERA, pose, spec.rng(seed, j, 1))
-            write_png(out / "hazard" / rel, np.ascontiguousarray(rgb[..., ::-1]))
+            bgr, _, _ = render(scene, HAZARD_CAMERA, pose, spec.rng(seed, j, 1), bgr=True)
+            write_png(out / "hazard" / rel, bgr)
         rows["manifest"].append((rel, str(label), scenario, spec.name, stem))
         if hazard_corners is not None:
             box = _hull_rect(hazard_corners, pose)
@@ -297,5 +331,5 @@ def _hull_rect(box_corners: np.ndarray, pose) -> tuple[int, int, int, int] | Non
     return None if rect[0] < 0 else tuple(int(v) for v in rect)
 
 
-__all__ = ["HAZARD_CAMERA", "TRAVERSAL_CAMERA", "SequenceSpec", "corners", "hazard_counts", "hazard_plan",
-           "render_sequence", "sense_depth", "traversal_plan"]
+__all__ = ["HAZARD_CAMERA", "TRAVERSAL_CAMERA", "SequenceSpec", "build_tables", "corners", "hazard_counts",
+           "hazard_plan", "render_sequence", "sense_depth", "traversal_plan"]

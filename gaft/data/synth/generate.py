@@ -19,6 +19,7 @@ from gaft.data.synth.corpus import (
     HAZARD_CAMERA,
     TRAVERSAL_CAMERA,
     SequenceSpec,
+    build_tables,
     hazard_counts,
     hazard_plan,
     render_sequence,
@@ -26,7 +27,7 @@ from gaft.data.synth.corpus import (
     write_png,
 )
 
-VERSION = 1
+VERSION = 2  # 2: the faster renderer (same scenes, different bytes); resuming a version-1 folder is refused
 PRESETS = {
     "paper": {"traversal_frames": 3000, "scale": 1.0},
     "small": {"traversal_frames": 300, "scale": 0.2},
@@ -145,9 +146,7 @@ def generate(out_dir: str | os.PathLike, preset: str = "tiny", seed: int = 0, sc
             iterator = map(_worker, tasks)
             pool = None
         else:
-            from gaft.data.synth.textures import textures
-
-            textures()  # built before forking, so workers share the tables instead of each building them
+            build_tables()  # before forking, so workers share the tables instead of each building them
             pool = mp.get_context("spawn" if os.name == "nt" else "fork").Pool(workers)
             iterator = pool.imap_unordered(_worker, tasks)
         try:

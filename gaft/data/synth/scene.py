@@ -48,6 +48,14 @@ class Ground:
         zy = np.float32(self.gy) + mask * by + dmask * bump
         return z, zx, zy
 
+    def elevation(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Height z alone (what ray marching needs): :meth:`height` without the gradient's cosines."""
+        s = np.clip((np.abs(y) - self.flat) / self.ramp, 0.0, 1.0)
+        bump = np.zeros_like(x)
+        for a, kx, ky, ph in zip(self.amp, self.kx, self.ky, self.phase):
+            bump += np.float32(a) * np.sin(np.float32(kx) * x + np.float32(ky) * y + np.float32(ph))
+        return np.float32(self.gx) * x + np.float32(self.gy) * y + s * s * (3.0 - 2.0 * s) * bump
+
     def plane_normal(self) -> np.ndarray:
         """Unit upward normal of the corridor plane z = gx·x + gy·y."""
         n = np.array([-self.gx, -self.gy, 1.0])

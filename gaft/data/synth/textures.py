@@ -19,10 +19,10 @@ TEXTURE_SEED = 20240611
 
 @dataclass(frozen=True)
 class MipTexture:
-    """A square tileable texture (grey or RGB) with its mip chain flattened into one lookup table."""
+    """A square tileable texture (grey or RGB) with its mip chain flattened into one lookup table per channel."""
 
-    data: np.ndarray  # grey: [sum of level sizes²] float32; RGB: same length, uint64 = 4 packed float16
-    offsets: np.ndarray  # [L] int64 start of each level in ``data``
+    data: np.ndarray  # [C, sum of level sizes²] float32 (C = 1 grey, 3 RGB)
+    offsets: np.ndarray  # [L] int32 start of each level in ``data``
     size: int  # side of level 0 (a power of two)
     texel: float  # metres (or texture units) per level-0 texel
     colour: bool
@@ -31,28 +31,47 @@ class MipTexture:
     def levels(self) -> int:
         return len(self.offsets)
 
+    def level_of(self, footprint: np.ndarray | float) -> np.ndarray:
+        """Integer mip level [N] whose texel matches ``footprint`` (the size of a pixel on the surface)."""
+        # floor(log2(footprint / texel)) is the float32 exponent field; below one texel it is level 0.
+        ratio = np.ravel(np.asarray(footprint, dtype=np.float32)) * np.float32(1 / self.texel)
+        lvl = (ratio.view(np.int32) >> 23) - 127
+        return np.clip(lvl, 0, self.levels - 1, out=lvl)
+
     def sample(self, u: np.ndarray, v: np.ndarray, footprint: np.ndarray | float | None = None,
                level: np.ndarray | None = None) -> np.ndarray:
-        """Nearest-texel lookup at texture coordinates ``u, v`` [N] → grey [N] or RGB [3, N] float32.
+        """Nearest-texel lookup at texture coordinates ``u, v`` (any shape, N values) → grey [N] or RGB [3, N].
 
-        ``footprint`` (the size of a pixel on the surface, in texture units) or ``level`` (a float mip
-        level) picks the mip level whose texel matches the pixel, so distant samples do not alias.
+        ``footprint`` (the size of a pixel on the surface, in texture units, see :meth:`level_of`) or
+        ``level`` (a mip level ≥ 0, float or integer) picks the mip level whose texel matches the pixel, so
+        distant samples do not alias.
         """
-        if level is None:
-            if footprint is None:
-                level = np.zeros(np.shape(u), np.float32)
-            else:
-                ratio = np.maximum(np.asarray(footprint, dtype=np.float32) / np.float32(self.texel), 1.0)
-                level = np.log2(ratio)
-        lvl = np.minimum(np.asarray(level).astype(np.int64), self.levels - 1)
-        side = self.size >> lvl
-        iu = np.floor(u * np.float32(1 / self.texel)).astype(np.int64) >> lvl
-        iv = np.floor(v * np.float32(1 / self.texel)).astype(np.int64) >> lvl
-        index = self.offsets[lvl] + (iv & (side - 1)) * side + (iu & (side - 1))
+        inv = np.float32(1 / self.texel)
+        # Level-0 texel indices; floor(i / 2^l) is the arithmetic shift i >> l, negatives included.
+        iu = np.floor(np.ravel(u) * inv).astype(np.int32)
+        iv = np.floor(np.ravel(v) * inv).astype(np.int32)
+        if level is None and footprint is None:  # level 0 everywhere
+            iu &= np.int32(self.size - 1)
+            iv &= np.int32(self.size - 1)
+            iv *= np.int32(self.size)
+        else:
+            lvl = self.level_of(footprint) if level is None else np.minimum(
+                np.ravel(level).astype(np.int32), self.levels - 1)
+            iu >>= lvl
+            iv >>= lvl
+            side = np.right_shift(np.int32(self.size), lvl)
+            wrap = side - 1  # ``& (side - 1)`` wraps the tile
+            iu &= wrap
+            iv &= wrap
+            iv *= side
+            iv += np.take(self.offsets, lvl)
+        iv += iu
         if not self.colour:
-            return self.data[index]
-        texels = self.data[index].view(np.float16).reshape(-1, 4)
-        return np.ascontiguousarray(texels[:, :3].T, dtype=np.float32)
+            return np.take(self.data[0], iv)
+        out = np.empty((3, iv.size), np.float32)
+        for c in range(3):
+            np.take(self.data[c], iv, out=out[c])
+        return out
 
 
 def _mip(tile: np.ndarray, texel: float, min_side: int = 8) -> MipTexture:
@@ -68,14 +87,8 @@ def _mip(tile: np.ndarray, texel: float, min_side: int = 8) -> MipTexture:
         start += flat.shape[0]
         half = level.shape[0] // 2
         level = cv2.resize(level, (half, half), interpolation=cv2.INTER_AREA).reshape(half, half, channels)
-    data = np.concatenate(levels)
-    if colour:
-        packed = np.zeros((len(data), 4), np.float16)
-        packed[:, :channels] = data
-        data = packed.view(np.uint64).ravel()
-    else:
-        data = np.ascontiguousarray(data[:, 0])
-    return MipTexture(data, np.asarray(offsets, dtype=np.int64), tile.shape[0], texel, colour)
+    data = np.ascontiguousarray(np.concatenate(levels).T)  # [C, texels]
+    return MipTexture(data, np.asarray(offsets, dtype=np.int32), tile.shape[0], texel, colour)
 
 
 def value_noise(rng: np.random.Generator, size: int, octaves: tuple[int, ...], gains: tuple[float, ...],
@@ -117,17 +130,22 @@ def _leaf_litter(rng: np.random.Generator, size: int = 1024) -> np.ndarray:
     axes = np.stack([rng.uniform(6, 17, n_leaves), rng.uniform(3, 7, n_leaves)], 1)
     angles = rng.uniform(0, 180, n_leaves)
     colours = palette[rng.integers(0, len(palette), n_leaves)] * rng.uniform(0.55, 1.15, (n_leaves, 1))
+    # A shape is drawn again shifted by -size along each axis it overhangs, so the tile wraps; shapes that
+    # stay inside the canvas (most of them) are drawn once.
+    shifts = [[(dx, dy) for dx in ((0, -size) if wrap_x else (0,)) for dy in ((0, -size) if wrap_y else (0,))]
+              for wrap_x in (False, True) for wrap_y in (False, True)]
+    reach = axes[:, 0] + 2
+    wraps = 2 * (centres[:, 0] + reach > size) + (centres[:, 1] + reach > size)
     for k in range(n_leaves):
         colour = tuple(float(c) for c in colours[k])
         shade = tuple(float(c) * 0.45 for c in colours[k])
         ax = (int(axes[k, 0]), int(axes[k, 1]))
-        for dx in (0, -size):
-            for dy in (0, -size):
-                centre = (int(centres[k, 0]) + dx, int(centres[k, 1]) + dy)
-                # A darker rim under each leaf reads as the gap between stacked leaves.
-                cv2.ellipse(canvas, centre, (ax[0] + 1, ax[1] + 1), angles[k], 0, 360, shade, -1, cv2.LINE_AA)
-                cv2.ellipse(canvas, centre, ax, angles[k], 0, 360, colour, -1, cv2.LINE_AA)
-                cv2.line(canvas, centre, centre, shade, 1)
+        for dx, dy in shifts[wraps[k]]:
+            centre = (int(centres[k, 0]) + dx, int(centres[k, 1]) + dy)
+            # A darker rim under each leaf reads as the gap between stacked leaves.
+            cv2.ellipse(canvas, centre, (ax[0] + 1, ax[1] + 1), angles[k], 0, 360, shade, -1, cv2.LINE_AA)
+            cv2.ellipse(canvas, centre, ax, angles[k], 0, 360, colour, -1, cv2.LINE_AA)
+            cv2.line(canvas, centre, centre, shade, 1)
     n_twigs = 260
     starts = rng.random((n_twigs, 2)) * size
     lengths = rng.uniform(20, 90, n_twigs)
