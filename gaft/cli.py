@@ -97,6 +97,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"gaft: unknown command {argv[0]!r}; known commands: {known}", file=sys.stderr)
         return 2
     module = commands[argv[0]]
+    if callable(getattr(module, "main", None)):
+        # a command with its own parser (e.g. jsonargparse, for class_path configs) takes the raw arguments
+        return int(module.main(argv[1:]) or 0)
     parser = argparse.ArgumentParser(prog=f"gaft {argv[0]}", description=getattr(module, "HELP", None))
     module.configure(parser)
     args = parser.parse_args(argv[1:])

@@ -4,7 +4,9 @@ Each module in this package is one command. It defines:
 
 - ``NAME: str`` (defaults to the module name) and ``HELP: str``, a one-line description;
 - ``configure(parser: argparse.ArgumentParser) -> None`` adding its arguments;
-- ``run(args: argparse.Namespace) -> int | None`` doing the work (import heavy modules inside).
+- ``run(args: argparse.Namespace) -> int | None`` doing the work (import heavy modules inside);
+- or, instead of ``configure``/``run``, ``main(argv: list[str]) -> int``, which receives the raw arguments
+  (for commands with their own parser, e.g. jsonargparse for ``class_path`` configs).
 
 Modules are discovered by name, so adding a command is adding a file.
 """

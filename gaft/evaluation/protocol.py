@@ -6,13 +6,19 @@ scores; refit the probe on the whole outer training set; apply it with that thre
 All probes of a chunk of repetitions (inner and outer, every direction) are trained by one call of
 :func:`gaft.heads.probe.fit_probes`.
 
+A method whose backbone is trained inside the protocol (the supervised baselines of SPEC §10) has one
+feature table per (repetition, direction): ``run_protocol(frames, out, features_for=fn)`` asks
+``fn(repetition, direction)`` for that table, only for pairs not yet in ``results.csv``, and evaluates
+each pair on its own (a chunk of one split), with the same splits, threshold rule and files.
+
 Output directory:
 
 - ``protocol.json``: the settings; a rerun with different settings is refused, naming the keys.
 - ``results.csv``: one row per (repetition, direction), rewritten atomically after every chunk. A
   rerun continues at the first unfinished repetition, so an interrupted evaluation ends with the
   same file as an uninterrupted one. Chunks are aligned to multiples of ``chunk`` and always train
-  their full width, so floating-point results do not depend on where a run was interrupted.
+  their full width, so floating-point results do not depend on where a run was interrupted. With
+  ``features_for`` the file is rewritten after every pair and a rerun evaluates only missing pairs.
 - ``summary.json``: means and SDs over repetitions, counts, trivial references and notes.
 - ``tensorboard/``: per-repetition F2 and its running mean, the first repetition's PR curves, hparams.
 """
@@ -25,7 +31,7 @@ import json
 import math
 import os
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -319,11 +325,15 @@ def run_protocol(
     progress: bool = True,
     tensorboard: bool = True,
     extra_summary: Mapping[str, Any] | None = None,
+    features_for: Callable[[int, int], FeatureTable] | None = None,
+    method_settings: Mapping[str, Any] | None = None,
+    notes: list[str] | None = None,
 ) -> dict[str, Any]:
     """Run (or continue) the repeated-LOSO protocol on a feature table; returns the summary.
 
     Args:
-        features: a :class:`FeatureTable` or the path of a feature file.
+        features: a :class:`FeatureTable` or the path of a feature file; with ``features_for``, the table
+            that defines the rows (its ``features`` are not used and may have zero columns).
         out_dir: output directory (created; resumed when it holds the same protocol).
         repetitions: R, repetitions to have when done.
         seed: protocol seed; splits depend on (seed, repetition) only.
@@ -338,8 +348,16 @@ def run_protocol(
         progress: show a progress bar over repetitions.
         tensorboard: write TensorBoard logs under ``out_dir/tensorboard``.
         extra_summary: further top-level keys of ``summary.json`` (e.g. ``group``/``setting`` of an ablation).
+        features_for: ``(repetition, direction) -> FeatureTable`` with the rows of ``features`` in the same
+            order: each pair is evaluated on its own features (a method trained per split). It is called
+            only for pairs missing from ``results.csv``, in (repetition, direction) order; ``chunk`` and the
+            progress bar do not apply (the callable reports its own progress).
+        method_settings: settings of the method that produces the features (e.g. its training); recorded
+            in ``protocol.json`` and compared on resume like the protocol's own.
+        notes: further notes of ``summary.json`` (after the protocol's and the features' ``meta`` notes).
     """
     table = features if isinstance(features, FeatureTable) else load_features(features)
+    notes_extra = list(notes or [])
     probe = probe or ProbeConfig()
     if backend not in BACKENDS:
         raise ProtocolError(f"backend must be one of {BACKENDS}, got {backend!r}")
@@ -367,6 +385,9 @@ def run_protocol(
                 "features": table.fingerprint(),
                 "method": method,
                 "run": run,
+                # keys only present when used, so the protocol.json of earlier evaluations still matches
+                **({"features_per_split": True} if features_for is not None else {}),
+                **({"method_settings": dict(method_settings)} if method_settings is not None else {}),
             }
         )
     )
@@ -380,27 +401,18 @@ def run_protocol(
 
     k = splitter.k
     rows = read_results(out / RESULTS_FILE) if (out / RESULTS_FILE).is_file() else []
-    start = _complete_prefix(rows, k)
-    rows = [r for r in rows if r["repetition"] < start]
-
     writer = _tensorboard(out) if tensorboard else None
-    bar = _progress(progress, repetitions, min(start, repetitions))
     try:
-        first_chunk = start // chunk
-        for c in range(first_chunk, -(-repetitions // chunk)):
-            block = range(c * chunk, (c + 1) * chunk)  # full aligned width, see module docstring
-            splits = [sp for r in block for sp in splitter.splits(r)]
-            result = evaluate_chunk(table, splits, folds, beta, probe, backend, device)
-            keep = [r for r in result.rows if start <= r["repetition"] < repetitions]
-            rows.extend(keep)
-            write_atomic(out / RESULTS_FILE, _results_text(rows))
-            if writer is not None:
-                _log_chunk(writer, rows, keep, result, splitter.scenarios)
-            if bar is not None:
-                bar[0].update(bar[1], advance=len({r["repetition"] for r in keep}))
-    finally:
-        if bar is not None:
-            bar[0].stop()
+        if features_for is not None:
+            rows = _run_per_split(table, splitter, features_for, rows, out, repetitions, folds, beta, probe, backend,
+                                  device, writer)
+        else:
+            rows = _run_chunks(table, splitter, rows, out, repetitions, folds, beta, probe, chunk, backend, device,
+                               writer, progress)
+    except BaseException:
+        if writer is not None:
+            writer.close()
+        raise
 
     header = {
         "method": method,
@@ -422,12 +434,77 @@ def run_protocol(
     if backend != "batched":
         notes.append(f"probes trained by the {backend} backend")
     notes += [str(n) for n in meta.get("notes", []) if isinstance(meta.get("notes"), list)]
+    notes += [str(n) for n in notes_extra]
     summary = summarise(rows, table, settings, repetitions, header, notes)
     write_atomic(out / SUMMARY_FILE, json.dumps(summary, indent=2))
     if writer is not None:
         _log_hparams(writer, settings, summary)
         writer.close()
     return summary
+
+
+def _run_chunks(table, splitter, rows, out, repetitions, folds, beta, probe, chunk, backend, device, writer,
+                progress) -> list[dict[str, Any]]:
+    """Evaluate the missing repetitions on one feature table, a chunk of repetitions per probe batch."""
+    start = _complete_prefix(rows, splitter.k)
+    rows = [r for r in rows if r["repetition"] < start]
+    bar = _progress(progress, repetitions, min(start, repetitions))
+    try:
+        first_chunk = start // chunk
+        for c in range(first_chunk, -(-repetitions // chunk)):
+            block = range(c * chunk, (c + 1) * chunk)  # full aligned width, see module docstring
+            splits = [sp for r in block for sp in splitter.splits(r)]
+            result = evaluate_chunk(table, splits, folds, beta, probe, backend, device)
+            keep = [r for r in result.rows if start <= r["repetition"] < repetitions]
+            rows.extend(keep)
+            write_atomic(out / RESULTS_FILE, _results_text(rows))
+            if writer is not None:
+                _log_chunk(writer, rows, keep, result, splitter.scenarios)
+            if bar is not None:
+                bar[0].update(bar[1], advance=len({r["repetition"] for r in keep}))
+    finally:
+        if bar is not None:
+            bar[0].stop()
+    return rows
+
+
+def _check_same_rows(frames: FeatureTable, table: FeatureTable, repetition: int, direction: int) -> None:
+    if not isinstance(table, FeatureTable):
+        raise ProtocolError(f"features_for({repetition}, {direction}) must return a FeatureTable, "
+                            f"got {type(table).__name__}")
+    same = len(table) == len(frames) and all(
+        np.array_equal(getattr(table, key), getattr(frames, key))
+        for key in ("frame_id", "label", "scenario", "source", "is_augmented")
+    )
+    if not same:
+        raise ProtocolError(
+            f"features_for({repetition}, {direction}) returned {table.origin} with other rows than the protocol's "
+            f"table ({len(table)} vs {len(frames)} rows, or another order); the splits index the same rows"
+        )
+
+
+def _run_per_split(frames, splitter, features_for, rows, out, repetitions, folds, beta, probe, backend, device,
+                   writer) -> list[dict[str, Any]]:
+    """Evaluate every missing (repetition, direction) on the table ``features_for`` gives for it."""
+    done = {(r["repetition"], r["direction"]) for r in rows}
+    scores: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+    for rep in range(repetitions):
+        new = []
+        for sp in splitter.splits(rep):
+            if (rep, sp.direction) in done:
+                continue
+            table = features_for(rep, sp.direction)
+            _check_same_rows(frames, table, rep, sp.direction)
+            result = evaluate_chunk(table, [sp], folds, beta, probe, backend, device)
+            new.extend(result.rows)
+            scores.update(result.test_scores)
+            rows = sorted([*rows, *result.rows], key=lambda r: (r["repetition"], r["direction"]))
+            done.add((rep, sp.direction))
+            write_atomic(out / RESULTS_FILE, _results_text(rows))
+        if writer is not None and new and all((rep, d) in done for d in range(splitter.k)):
+            _log_chunk(writer, rows, [r for r in rows if r["repetition"] == rep], ChunkOutput(new, scores),
+                       splitter.scenarios)
+    return rows
 
 
 # logging ----------------------------------------------------------------------------------------
@@ -466,6 +543,8 @@ def _log_chunk(writer, rows, new_rows, result: ChunkOutput, scenarios: list[str]
             writer.add_scalar(f"loso/{name}", float(np.mean(values)), rep)
     if 0 in reps:
         for direction, name in enumerate(scenarios):
+            if (0, direction) not in result.test_scores:  # evaluated by an earlier, interrupted run
+                continue
             labels, scores = result.test_scores[(0, direction)]
             probs = 1.0 / (1.0 + np.exp(-scores))
             writer.add_pr_curve(f"loso/test_pr_heldout_{name}", labels.astype(int), probs, global_step=0)

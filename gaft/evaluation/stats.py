@@ -47,7 +47,8 @@ RESULT_COLUMNS = (
 TEXT_COLUMNS = ("direction", "heldout_scenario", "split_id")
 METRIC_COLUMNS = tuple(c for c in RESULT_COLUMNS if c not in TEXT_COLUMNS and c != "repetition")
 SUMMARY_KEYS = ("method", "run", "adapter_params", "protocol", "references")
-METHOD_ALIASES = {"frozen": "frozen_rollout"}
+# names other commands default to (gaft test names a run gaft_<adapter registry name>)
+METHOD_ALIASES = {"frozen": "frozen_rollout", "gaft_lora_qkv": "gaft_qkv", "gaft_lora_qkv_mlp": "gaft_qkv_mlp"}
 POOLING_CONTROLS = ("frozen_cls", "frozen_mean")
 
 

@@ -80,6 +80,9 @@ class HazardFeatureExtractor(pl.LightningModule):
         out_dir: output folder; may use ``{method}``, ``{run}`` and ``{pooling}`` (the primary pooling).
         cache_dir: feature cache folder; ``None`` computes the features every time.
         require_adapter: refuse to run without ``adapter`` (set by configs of adapted methods).
+        group, setting: ablation family and value of this run (``beta_kl`` / ``0.001``, ``rank`` / ``8``,
+            ``prior`` / ``height_band``, ``pooling`` / ``cls``), recorded in ``summary.json`` for Table 3;
+            both or neither.
     """
 
     def __init__(
@@ -93,8 +96,13 @@ class HazardFeatureExtractor(pl.LightningModule):
         out_dir: str = "runs/probe/{method}",
         cache_dir: str | None = None,
         require_adapter: bool = False,
+        group: str | None = None,
+        setting: str | int | float | None = None,
     ) -> None:
         super().__init__()
+        if (group is None) != (setting is None):
+            raise ValueError(f"model.group and model.setting go together (Table 3 row), got {group!r} and {setting!r}")
+        self.ablation = {} if group is None else {"group": str(group), "setting": str(setting)}
         self.backbone_config = backbone or BackboneConfig()
         self.poolings = [pooling] if isinstance(pooling, str) else list(pooling)
         unknown = [p for p in self.poolings if p not in POOLING_MODES]
@@ -346,6 +354,7 @@ class HazardFeatureExtractor(pl.LightningModule):
                 },
                 "backbone": {"name": self.backbone_config.name, "weights_sha256": self.weights_sha256},
                 "adapter_file": self.adapter_file,
+                **self.ablation,
             },
         )
         metrics = {f"loso/{k}": v["mean"] for k, v in summary["metrics"].items() if v["mean"] is not None}

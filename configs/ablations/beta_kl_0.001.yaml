@@ -1,0 +1,17 @@
+# Table 3 ablation "beta_kl, QKV/RANSAC" = 0.001: stacked on configs/gaft/qkv.yaml (GAFT QKV, RANSAC prior, r =
+# 32, beta_kl = 0.05), it sets model.beta_kl (the weight of L_KL) and names the run gaft_qkv_beta_kl_0.001;
+# every other value comes from qkv.yaml.
+#
+#   gaft fit --config configs/gaft/qkv.yaml --config configs/ablations/beta_kl_0.001.yaml \
+#            --data.root TRAVERSAL_DIR --model.backbone.weights FILE --seed_everything 0
+#   gaft test --config configs/probe/gaft.yaml --data.root HAZARD_DIR --model.backbone.weights FILE \
+#            --model.adapter runs/gaft_qkv_beta_kl_0.001/version_0/checkpoints/best.adapter.safetensors \
+#            --model.run 0 --model.method gaft_qkv --model.group beta_kl --model.setting 0.001 \
+#            --model.out_dir 'runs/probe/{method}_beta_kl_0.001/run{run}'
+model:
+  init_args:
+    beta_kl: 0.001
+trainer:
+  logger:
+    init_args:
+      name: gaft_qkv_beta_kl_0.001  # keeps this setting's runs apart from the base's

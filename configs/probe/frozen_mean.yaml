@@ -1,0 +1,53 @@
+# Stage 2 pooling control (Table 3 "Frozen pooling", mean patch; paper F2 0.0588): frozen DINOv2 ViT-S/14, one
+# vector per frame from the mean of the patch tokens instead of rollout pooling, the same probe and 50
+# repetitions of LOSO. This file equals frozen_rollout.yaml except for pooling, method and the output folders
+# (a test checks it). All three poolings share one cached forward: after frozen_rollout.yaml it reads the
+# feature cache only.
+#
+#   gaft test --config configs/probe/frozen_mean.yaml --data.root HAZARD_DIR \
+#             --model.backbone.weights dinov2_vits14_pretrain.pth
+trainer:
+  accelerator: auto
+  devices: 1
+  precision: 32-true
+  logger: false
+  enable_checkpointing: false
+  default_root_dir: runs/probe/frozen_mean  # config.yaml of the run lands here
+model:
+  class_path: gaft.modules.features.HazardFeatureExtractor
+  init_args:
+    backbone:
+      name: dinov2_vits14
+      weights: null  # --model.backbone.weights FILE (without it: random init, with a warning)
+      img_size: 224
+    adapter: null
+    pooling: [mean, rollout, cls]  # the first is evaluated; all are cached
+    method: frozen_mean
+    run: null
+    out_dir: runs/probe/frozen_mean
+    cache_dir: runs/cache/features
+    protocol:
+      repetitions: 50
+      seed: 0
+      folds: 5
+      beta: 2.0
+      normal_split_by: frame
+      chunk: 10
+      probe:
+        lr: 0.01
+        steps: 300
+        weight_decay: 0.0
+        alpha: 0.75
+        gamma: 2.0
+      tensorboard: true
+      progress: true
+data:
+  class_path: gaft.data.hazard_datamodule.HazardDataModule
+  init_args:
+    root: null  # --data.root HAZARD_DIR (holds manifest.csv)
+    batch_size: 32
+    num_workers: 4
+    variants: 20
+    augment_seed: 0
+    size: 224
+    crop: 448

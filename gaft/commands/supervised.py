@@ -1,0 +1,48 @@
+"""``gaft supervised``: a supervised PEFT baseline (SPEC §10), trained inside the repeated-LOSO protocol.
+
+    gaft supervised --config configs/baselines/sup_lora_qkv_mlp.yaml --data.root HAZARD_DIR \\
+        --backbone.weights dinov2_vits14_pretrain.pth --seed 3
+
+The config holds the init arguments of :class:`gaft.modules.supervised.SupervisedBaseline` in the
+``class_path``/``init_args`` style of the LightningCLI configs; several ``--config`` files merge in
+order, any value can be overridden with a dotted flag (``--trainer.max_epochs 2``,
+``--adapter.init_args.r 8``), and ``--print_config`` shows the merged result.
+"""
+
+from __future__ import annotations
+
+HELP = "supervised PEFT baseline: adapter + head trained per LOSO split, evaluated by the Stage 2 protocol"
+
+
+def build_parser():
+    """The jsonargparse parser of ``gaft supervised`` (top-level keys: the runner's init arguments)."""
+    from jsonargparse import ActionConfigFile, ArgumentParser
+
+    from gaft.modules.supervised import SupervisedBaseline
+
+    parser = ArgumentParser(prog="gaft supervised", description=HELP, default_meta=False)
+    parser.add_argument("--config", action=ActionConfigFile, help="config file(s) (YAML), merged in order")
+    parser.add_class_arguments(SupervisedBaseline, fail_untyped=True, sub_configs=True)
+    return parser
+
+
+def instantiate(argv: list[str]):
+    """Parse ``argv`` and build the :class:`SupervisedBaseline` it describes (without running it)."""
+    from gaft.modules.supervised import SupervisedBaseline
+
+    parser = build_parser()
+    config = parser.parse_args(argv)
+    objects = parser.instantiate_classes(config).as_dict()
+    objects.pop("config", None)
+    return SupervisedBaseline(**objects)
+
+
+def main(argv: list[str]) -> int:
+    """Run one seed of a supervised baseline; prints the LOSO F2 and where the results are."""
+    baseline = instantiate(argv)
+    summary = baseline.run()
+    f2 = summary["metrics"]["f2"]
+    sd = "" if f2["sd"] is None else f" ± {f2['sd']:.4f}"
+    print(f"{baseline.method} seed {baseline.seed}: LOSO F2 {f2['mean']:.4f}{sd} over "
+          f"{summary['repetitions_done']} repetitions; results in {baseline.out_dir}")
+    return 0
