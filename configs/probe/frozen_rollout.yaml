@@ -1,12 +1,12 @@
 # Stage 2, the frozen baseline (Table 1 "frozen", Table 3 "rollout"): frozen DINOv2 ViT-S/14, patch tokens
 # pooled by attention rollout, affine focal-loss probe, 50 repetitions of leave-one-scenario-out.
-# Features of every pooling in `pooling` are cached, so the `mean` / `cls` controls reuse this forward:
+# Features of every pooling in `pooling` are cached, so the `mean` / `cls` controls (frozen_mean.yaml,
+# frozen_cls.yaml) reuse this forward:
 #
 #   gaft test --config configs/probe/frozen_rollout.yaml --data.root HAZARD_DIR \
 #             --model.backbone.weights dinov2_vits14_pretrain.pth
-#   gaft test --config configs/probe/frozen_rollout.yaml --data.root HAZARD_DIR \
-#             --model.backbone.weights dinov2_vits14_pretrain.pth --model.pooling '[mean, rollout, cls]' \
-#             --model.out_dir runs/probe/frozen_mean --model.method frozen_mean
+#   gaft test --config configs/probe/frozen_mean.yaml --data.root HAZARD_DIR \
+#             --model.backbone.weights dinov2_vits14_pretrain.pth
 trainer:
   accelerator: auto
   devices: 1
