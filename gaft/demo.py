@@ -1,0 +1,96 @@
+"""``python -m gaft.demo`` (what ``make demo`` runs): the synthetic benchmark, the demo study, its report; timed.
+
+1. ``gaft synth --out synth/small --preset small --workers 2`` (returns at once when the set is complete);
+2. ``gaft study --config configs/study/demo.yaml`` (resumable: a second demo skips what is done);
+3. prints where the report is, and the wall-clock and CPU time of the whole.
+
+Run it from the repository root: the study file and the configs it names are paths relative to it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+SYNTH_DIR = "synth/small"
+STUDY_FILE = "configs/study/demo.yaml"
+
+
+def _cpu_seconds() -> float:
+    t = os.times()  # children count once they have been waited for: the synth pool and every study step
+    return t.user + t.system + t.children_user + t.children_system
+
+
+def _duration(seconds: float) -> str:
+    minutes, sec = divmod(int(round(seconds)), 60)
+    return f"{minutes} min {sec:02d} s"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the demo; returns the exit status."""
+    parser = argparse.ArgumentParser(prog="python -m gaft.demo", description=__doc__.splitlines()[0])
+    parser.add_argument("--synth", default=SYNTH_DIR, metavar="DIR", help="synthetic set folder (default: %(default)s)")
+    parser.add_argument("--study", default=STUDY_FILE, metavar="FILE", help="study file (default: %(default)s)")
+    parser.add_argument("--workers", type=int, default=2, help="synth worker processes (default: %(default)s)")
+    args = parser.parse_args(argv)
+
+    from rich.console import Console
+
+    from gaft.data.synth import generate
+    from gaft.study import StudyError, load_study, run_study
+
+    console = Console()
+    if not Path(args.study).is_file():
+        print(f"gaft demo: {args.study} not found: run the demo from the repository root (make demo)", file=sys.stderr)
+        return 2
+    wall0, cpu0 = time.perf_counter(), _cpu_seconds()
+    try:
+        data = {"data.traversal": f"{args.synth}/traversal", "data.hazard": f"{args.synth}/hazard"}
+        study = load_study(args.study, data)
+    except StudyError as err:
+        console.print(f"gaft demo: {err}", markup=False)
+        return 2
+
+    console.rule("1/2  synthetic forest benchmark (gaft synth --preset small)")
+    try:
+        meta = generate(args.synth, preset="small", seed=0, workers=args.workers, progress=True)
+    except FileExistsError as err:
+        console.print(f"gaft demo: {err}", markup=False)
+        console.print(f"(a set made by another version of the generator: remove {args.synth} and {study.out}, "
+                      "whose results were computed on it, then run the demo again)", markup=False)
+        return 2
+    counts = meta["counts"]
+    hazard = counts["hazard"]
+    positives = sum(hazard[k]["frames"] for k in ("log", "protrusion"))
+    console.print(f"{args.synth}: {counts['traversal']['frames']} RGB-D traversal frames, {positives} hazard frames, "
+                  f"{hazard['normal']['frames']} normal frames ({_duration(time.perf_counter() - wall0)})")
+    synth_wall = time.perf_counter() - wall0
+
+    console.rule(f"2/2  study {study.name} (gaft study --config {args.study})")
+    try:
+        outcome = run_study(study, console=console)
+    except StudyError as err:
+        console.print(f"gaft demo: {err}", markup=False)
+        return 2
+    except KeyboardInterrupt:
+        console.print("demo interrupted; run it again to continue where it stopped")
+        return 130
+
+    wall, cpu = time.perf_counter() - wall0, _cpu_seconds() - cpu0
+    console.rule("demo")
+    if outcome.report_dir is not None:
+        console.print(f"report:  {outcome.report_dir / 'report.md'}")
+        console.print(f"figure:  {outcome.report_dir / 'figure2.png'}")
+        console.print(f"tables:  {outcome.report_dir}/table{{1,2,3}}.md, paired.md (CSV beside them)")
+    console.print(f"runs:    {study.out} (TensorBoard: tensorboard --logdir {study.out})")
+    console.print(f"time:    {_duration(wall)} wall clock (synth {_duration(synth_wall)}), {_duration(cpu)} CPU "
+                  f"on {os.cpu_count()} cores")
+    return 0 if outcome.complete else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,255 @@
+"""``gaft study``: planning, file-based state, and a tiny study interrupted, resumed and finished."""
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+import yaml
+from synth_fixtures import tiny_dataset
+
+from gaft.cli import main
+from gaft.study import (
+    DONE,
+    PARTIAL,
+    TODO,
+    StudyError,
+    load_study,
+    parse_study,
+    plan_study,
+    read_log,
+    run_study,
+    step_command,
+    step_state,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+SIZE = "42"  # 3x3 patches: the pipeline runs whole in seconds
+
+
+def _raw(out: Path, root: Path) -> dict:
+    """A study of two methods on the tiny set: the frozen backbone and GAFT QKV (one seed, a few Stage 1 steps)."""
+    return {
+        "name": "tiny",
+        "out": str(out),
+        "data": {"traversal": str(root / "traversal"), "hazard": str(root / "hazard")},
+        "backbone": {"name": "tiny", "weights": None},
+        "seeds": [0],
+        "protocol": {"repetitions": 2, "seed": 0, "folds": 3},
+        "report": {"reference": "gaft_qkv", "draws": 200},
+        "args": {
+            "stage1": ["--data.num_workers", 0, "--data.batch_size", 2, "--data.val_frac", 0.34, "--data.size", SIZE,
+                       "--model.backbone.img_size", SIZE, "--trainer.max_epochs", 1, "--trainer.limit_train_batches",
+                       2, "--model.preview_every_n_steps", 0],
+            "probe": ["--data.num_workers", 0, "--data.size", SIZE, "--model.backbone.img_size", SIZE,
+                      "--data.variants", 2, "--model.protocol.chunk", 2, "--model.protocol.probe.steps", 50,
+                      "--model.protocol.tensorboard", False, "--model.protocol.progress", False,
+                      "--trainer.accelerator", "cpu"],
+        },
+        "methods": [
+            {"name": "frozen_rollout", "kind": "frozen", "probe": str(REPO / "configs/probe/frozen_rollout.yaml")},
+            {"name": "gaft_qkv", "kind": "gaft", "probe": str(REPO / "configs/probe/gaft.yaml"),
+             "stage1": [str(REPO / "configs/gaft/demo.yaml"), str(REPO / "configs/gaft/demo_qkv.yaml")]},
+        ],
+    }  # fmt: skip
+
+
+def _statuses(outcome) -> dict[str, str]:
+    return {r.step: r.status for r in outcome.records}
+
+
+# the study file -----------------------------------------------------------------------------------
+
+
+def test_study_files_of_the_repository_parse_and_plan():
+    demo = load_study(REPO / "configs/study/demo.yaml")
+    assert demo.seeds == (0, 1, 2) and demo.protocol.repetitions == 10 and demo.backbone_name == "tiny"
+    assert [m.name for m in demo.methods] == ["frozen_rollout", "sup_lora_qkv", "gaft_qkv", "gaft_qkv_mlp"]
+    steps = plan_study(demo)
+    # frozen once; per seed: one supervised step, two GAFT entries of two steps each
+    assert len(steps) == 1 + 3 * (1 + 2 + 2)
+    paper = load_study(REPO / "configs/study/paper.yaml", {"data.hazard": "H", "backbone.weights": "W.pth"})
+    assert paper.seeds == tuple(range(10)) and paper.protocol.repetitions == 50
+    names = {m.name for m in paper.methods}
+    assert names == {"frozen_rollout", "sup_lora_qkv", "sup_lora_qkv_mlp", "vpt_deep", "adaptformer", "gaft_qkv",
+                     "gaft_qkv_mlp"}
+    probe = next(s for s in plan_study(paper) if s.id == "gaft_qkv/run3/loso")
+    args = list(probe.argv)
+    assert args[args.index("--model.backbone.weights") + 1] == "W.pth"
+    assert args[args.index("--data.root") + 1] == "H" and args[args.index("--model.run") + 1] == "3"
+    ablations = load_study(REPO / "configs/study/ablations.yaml")
+    labels = {(m.name, m.group, m.setting) for m in ablations.methods}
+    assert ("gaft_qkv", "beta_kl", "0.001") in labels and ("gaft_qkv", "rank", "8") in labels
+    # pooling controls need no group: the report files frozen_cls / frozen_mean under Table 3's pooling rows
+    assert ("frozen_cls", None, None) in labels and ablations.seeds == tuple(range(5))
+
+
+def test_plan_paths_and_commands(tmp_path):
+    study = parse_study(_raw(tmp_path / "s", tmp_path / "data"), "t.yaml", {"seeds": "0,4"})
+    steps = plan_study(study)
+    assert [s.id for s in steps] == ["frozen_rollout/loso", "gaft_qkv/run0/stage1", "gaft_qkv/run0/loso",
+                                     "gaft_qkv/run4/stage1", "gaft_qkv/run4/loso"]
+    fit, probe = steps[3], steps[4]
+    assert fit.out == tmp_path / "s" / "gaft_qkv" / "run4" / "stage1"
+    assert probe.adapter == fit.adapter == fit.out / "checkpoints" / "best.adapter.safetensors"
+    args = list(fit.argv)
+    assert args[args.index("--seed_everything") + 1] == "4"
+    assert args[args.index("--trainer.logger.init_args.version") + 1] == "stage1"
+    assert args[args.index("--data.val_frac") + 1] == "0.34"  # YAML numbers become command-line text
+    probe_args = list(probe.argv)
+    assert probe_args[probe_args.index("--model.adapter") + 1] == str(fit.adapter)
+    assert probe_args[probe_args.index("--model.method") + 1] == "gaft_qkv"
+    assert probe_args[probe_args.index("--model.protocol.tensorboard") + 1] == "false"
+    assert "--model.run" not in steps[0].argv  # the frozen backbone has no runs
+
+    # state follows the files: a last.ckpt makes the fit resumable, done.json + adapter make it done
+    assert step_state(fit) == TODO and "--ckpt_path" not in step_command(fit)
+    (fit.out / "checkpoints").mkdir(parents=True)
+    (fit.out / "checkpoints" / "last.ckpt").write_bytes(b"x")
+    assert step_state(fit) == PARTIAL
+    assert step_command(fit)[-2:] == ["--ckpt_path", "last"]  # found by the Trainer in the fixed logger folder
+    fit.adapter.write_bytes(b"x")
+    assert step_state(fit) == PARTIAL  # a best adapter appears after the first epoch: not the end of the fit
+    (fit.out / "done.json").write_text("{}")
+    assert step_state(fit) == DONE
+    probe.out.mkdir(parents=True)
+    (probe.out / "results.csv").write_text("repetition\n")
+    assert step_state(probe) == PARTIAL
+    (probe.out / "summary.json").write_text(json.dumps({"repetitions_done": 1, "protocol": {"repetitions": 2}}))
+    assert step_state(probe) == PARTIAL
+    (probe.out / "summary.json").write_text(json.dumps({"repetitions_done": 2, "protocol": {"repetitions": 2}}))
+    assert step_state(probe) == DONE
+
+
+def test_ablation_entries_and_reuse_of_stage1(tmp_path):
+    raw = _raw(tmp_path / "s", tmp_path / "data")
+    gaft = raw["methods"][1]
+    raw["methods"] = [
+        {**gaft, "group": "beta_kl", "setting": 0.05},
+        {"name": "gaft_qkv", "kind": "gaft", "probe": gaft["probe"], "group": "rank", "setting": 32,
+         "stage1_of": "gaft_qkv-beta_kl-0.05"},
+    ]
+    study = parse_study(raw, "t.yaml")
+    assert [m.id for m in study.methods] == ["gaft_qkv-beta_kl-0.05", "gaft_qkv-rank-32"]
+    steps = plan_study(study)
+    assert [s.id for s in steps] == ["gaft_qkv-beta_kl-0.05/run0/stage1", "gaft_qkv-beta_kl-0.05/run0/loso",
+                                     "gaft_qkv-rank-32/run0/loso"]
+    assert steps[2].adapter == steps[0].adapter  # rank 32 at β 0.05 is the same model: one Stage 1
+    args = list(steps[2].argv)
+    assert args[args.index("--model.group") + 1] == "rank" and args[args.index("--model.setting") + 1] == "32"
+    plain = plan_study(parse_study(_raw(tmp_path, tmp_path), "t.yaml"))[2]
+    assert "--model.group" not in plain.argv  # Table 1 entries carry no ablation label
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (lambda r: r.update(colour="red"), "unknown key(s) colour"),
+        (lambda r: r["methods"][0].pop("probe"), "a frozen entry needs 'probe'"),
+        (lambda r: r["methods"][0].update(kind="magic"), "methods[0].kind: expected one of frozen, gaft"),
+        (lambda r: r["methods"][1].update(config="x.yaml"), "'config' does not apply to a gaft entry"),
+        (lambda r: r["methods"].append(dict(r["methods"][0])), "frozen_rollout appear twice"),
+        (lambda r: r.update(seeds=[1, 1]), "seeds must be distinct"),
+        (lambda r: r["protocol"].update(repetitions=0), "protocol.repetitions: expected an integer >= 1"),
+        (lambda r: r["methods"][1].update(group="rank"), "'group' and 'setting' go together"),
+        (lambda r: r["methods"][1].update(stage1_of="frozen_rollout"), "needs either 'stage1'"),
+        (lambda r: r["data"].pop("traversal"), "data.traversal"),
+    ],
+)
+def test_bad_study_files_name_the_key(tmp_path, change, message):
+    raw = _raw(tmp_path, tmp_path)
+    change(raw)
+    with pytest.raises(StudyError, match="t.yaml") as err:
+        plan_study(parse_study(raw, "t.yaml"))
+    assert message in str(err.value)
+
+
+def test_missing_config_file_is_refused_before_anything_runs(tmp_path):
+    raw = _raw(tmp_path / "s", tmp_path)
+    raw["methods"][0]["probe"] = "configs/probe/nothing.yaml"
+    with pytest.raises(StudyError, match=r"methods\[0\].probe: configs/probe/nothing.yaml"):
+        run_study(parse_study(raw, "t.yaml"), runner=lambda argv, log: pytest.fail("ran a step"))
+    assert not (tmp_path / "s").exists()
+
+
+# a tiny study end to end --------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def tiny_root(tmp_path_factory):
+    return tiny_dataset(tmp_path_factory)
+
+
+def test_interrupted_study_resumes_without_redoing_finished_steps(tmp_path, tiny_root):
+    out = tmp_path / "study"
+    file = tmp_path / "tiny_study.yaml"
+    raw = _raw(out, tiny_root)
+    # a Table 3 row evaluating the same adapters under an ablation label: no Stage 1 of its own
+    raw["methods"].append({"name": "gaft_qkv", "kind": "gaft", "probe": str(REPO / "configs/probe/gaft.yaml"),
+                           "group": "prior", "setting": "proximity", "stage1_of": "gaft_qkv"})
+    file.write_text(yaml.safe_dump(raw))
+    study = load_study(file)
+    frozen, fit, probe, relabelled = plan_study(study)
+
+    # first call stops after one step, as an interruption would
+    first = run_study(study, max_steps=1)
+    assert _statuses(first) == {"frozen_rollout/loso": "ran", "gaft_qkv/run0/stage1": "not run",
+                                "gaft_qkv/run0/loso": "not run", "gaft_qkv-prior-proximity/run0/loso": "not run"}
+    assert not first.complete and first.report is None and step_state(frozen) == DONE
+
+    # the second runs Stage 1; then the study is "killed" before recording the fit's end
+    second = run_study(study, max_steps=1)
+    assert _statuses(second)["frozen_rollout/loso"] == "skipped" and _statuses(second)["gaft_qkv/run0/stage1"] == "ran"
+    adapter_mtime = fit.adapter.stat().st_mtime_ns
+    (fit.out / "done.json").unlink()
+    assert step_state(fit) == PARTIAL
+    # ... and the frozen evaluation lost its last repetition and its summary
+    results = frozen.out / "results.csv"
+    rows = list(csv.DictReader(results.open()))
+    kept = [r for r in rows if r["repetition"] == "0"]
+    with results.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(kept)
+    (frozen.out / "summary.json").unlink()
+    assert step_state(frozen) == PARTIAL
+
+    # the rerun (through the command line) resumes both and finishes with the report
+    assert main(["study", "--config", str(file)]) == 0
+    assert step_state(fit) == step_state(probe) == step_state(frozen) == step_state(relabelled) == DONE
+    assert fit.adapter.stat().st_mtime_ns == adapter_mtime  # the finished fit was not trained again
+    resumed = list(csv.DictReader(results.open()))
+    assert resumed[: len(kept)] == kept and len(resumed) == len(rows)
+    assert [r["f2"] for r in resumed] == [r["f2"] for r in rows]  # same splits, same probes, same scores
+    log = read_log(out)
+    assert [r["step"] for r in log if r["status"] == "ran"] == ["frozen_rollout/loso", "gaft_qkv/run0/stage1",
+                                                                "gaft_qkv/run0/loso",
+                                                                "gaft_qkv-prior-proximity/run0/loso"]
+    assert [r["step"] for r in log if r["status"] == "resumed"] == ["frozen_rollout/loso", "gaft_qkv/run0/stage1"]
+    report = json.loads((out / "report" / "report.json").read_text())
+    assert {r["method"] for r in report["table1"] if r["kind"] == "method"} == {"frozen_rollout", "gaft_qkv"}
+    assert (out / "report" / "figure2.png").stat().st_size > 10_000
+    row = next(r for r in report["table3"] if r.get("group") == "prior")
+    assert (row["method"], row["setting"], row["n_runs"]) == ("gaft_qkv", "proximity", 1)
+    same = json.loads((relabelled.out / "summary.json").read_text())
+    assert same["feature_cache"]["hit"] and same["metrics"] == json.loads((probe.out / "summary.json").read_text())[
+        "metrics"]  # the same adapter: its features came from the cache and score alike
+    assert [p["b"] for p in report["paired"]] == ["frozen_rollout"]
+
+    # a finished study runs nothing, not even the report
+    report_mtime = (out / "report" / "report.json").stat().st_mtime_ns
+    again = run_study(study, runner=lambda argv, log: pytest.fail(f"reran {argv}"))
+    assert set(_statuses(again).values()) == {"skipped"} and again.complete
+    assert (out / "report" / "report.json").stat().st_mtime_ns == report_mtime
+
+    # the folder is bound to its protocol: a rerun with other settings is refused
+    with pytest.raises(StudyError, match="protocol: recorded"):
+        run_study(load_study(file, {"protocol.repetitions": 3}))
+
+
+def test_demo_refuses_to_run_outside_the_repository(tmp_path, monkeypatch, capsys):
+    from gaft import demo
+
+    monkeypatch.chdir(tmp_path)
+    assert demo.main([]) == 2
+    assert "run the demo from the repository root" in capsys.readouterr().err
