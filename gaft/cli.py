@@ -31,6 +31,11 @@ def _lightning_cli_class():
             if callable(hook):
                 hook(parser)
 
+        def _parse_ckpt_path(self) -> None:
+            # LightningCLI would re-read the module's saved hyperparameters as config values; in gaft the
+            # config on the command line is the authority and a checkpoint only restores state (resume).
+            return
+
         def before_instantiate_classes(self) -> None:
             # SPEC §8: bf16-mixed on a GPU, fp32 on the CPU; one config file serves both
             config = self.config[self.subcommand] if self.subcommand else self.config

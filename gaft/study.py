@@ -39,6 +39,8 @@ from typing import Any
 
 import yaml
 
+from gaft.io import write_json
+
 KINDS = ("frozen", "gaft", "supervised")
 STEP_KINDS = ("stage1", "probe", "supervised")
 ADAPTER_FILE = "checkpoints/best.adapter.safetensors"
@@ -493,12 +495,6 @@ def step_command(step: Step) -> list[str]:
     return argv
 
 
-def _write_json(path: Path, value: Any) -> None:
-    from gaft.evaluation.report import write_atomic
-
-    write_atomic(path, json.dumps(value, indent=2) + "\n")
-
-
 # execution ----------------------------------------------------------------------------------------
 
 Runner = Callable[[Sequence[str], Path | None], int]
@@ -613,7 +609,7 @@ def _check_folder(study: Study) -> None:
                              "(--out DIR) or the same settings")
     record.update(methods=[asdict(m) for m in study.methods], seeds=list(study.seeds))
     if not file.is_file() or json.loads(file.read_text()) != json.loads(json.dumps(record)):
-        _write_json(file, record)  # rewritten only on change: its time tells whether the report is current
+        write_json(file, record)  # rewritten only on change: its time tells whether the report is current
 
 
 def _append_log(study: Study, record: StepRecord) -> None:
@@ -714,7 +710,7 @@ def run_study(
             if step.adapter is None or not step.adapter.is_file():
                 code = -1
             else:
-                _write_json(step.out / STAGE1_DONE, {"argv": list(step_command(step)), "seconds": round(seconds, 2),
+                write_json(step.out / STAGE1_DONE, {"argv": list(step_command(step)), "seconds": round(seconds, 2),
                                                      "adapter": str(step.adapter)})
         if code == 0 and step.kind != "stage1" and step_state(step) != DONE:
             summary = _summary(step.out) or {}

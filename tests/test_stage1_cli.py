@@ -58,14 +58,20 @@ def test_fit_as_in_the_readme(tmp_path_factory, tmp_path):
     weights = tmp_path / "tiny.pth"
     torch.save(BackboneConfig(name="tiny").build().state_dict(), weights)
     runs = tmp_path / "runs"
-    lightning_cli(["fit", "--config", str(CONFIGS / "qkv_mlp.yaml"), "--data.root", str(synth),
-                   "--model.backbone.weights", str(weights), "--seed_everything", "3",
-                   # CPU-test size: a tiny backbone and two steps
-                   "--model.backbone.name", "tiny", "--model.adapter.init_args.r", "4", "--data.batch_size", "2",
-                   "--data.num_workers", "0", "--data.val_frac", "0.34", "--trainer.max_epochs", "1",
-                   "--trainer.limit_train_batches", "2",
-                   "--trainer.logger.init_args.save_dir", str(runs), "--model.preview_every_n_steps", "1"])
+    argv = ["fit", "--config", str(CONFIGS / "qkv_mlp.yaml"), "--data.root", str(synth),
+            "--model.backbone.weights", str(weights), "--seed_everything", "3",
+            # CPU-test size: a tiny backbone and two steps
+            "--model.backbone.name", "tiny", "--model.adapter.init_args.r", "4", "--data.batch_size", "2",
+            "--data.num_workers", "0", "--data.val_frac", "0.34", "--trainer.max_epochs", "1",
+            "--trainer.limit_train_batches", "2",
+            "--trainer.logger.init_args.save_dir", str(runs), "--model.preview_every_n_steps", "1"]
+    lightning_cli(argv)
     run = runs / "gaft_qkv_mlp" / "version_0"
+    # resuming from a checkpoint file through the CLI: the command-line config rules, the checkpoint restores state
+    resumed = lightning_cli([*argv[:-4], "--trainer.max_epochs", "2", "--trainer.logger.init_args.version", "resumed",
+                             "--trainer.logger.init_args.save_dir", str(runs),
+                             "--ckpt_path", str(run / "checkpoints" / "last.ckpt")])
+    assert resumed.trainer.current_epoch == 2 and resumed.trainer.global_step == 4
     for name in ("best.ckpt", "last.ckpt", "best.adapter.safetensors", "best.adapter.json", "last.adapter.json"):
         assert (run / "checkpoints" / name).is_file(), name
     saved = yaml.safe_load((run / "config.yaml").read_text())

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from collections.abc import Mapping
 from dataclasses import asdict
 from pathlib import Path
@@ -31,6 +30,7 @@ from safetensors.torch import save as save_safetensors_bytes
 
 from gaft.adapters.base import Adapter
 from gaft.backbone import PRESETS, BackboneConfig
+from gaft.io import atomic_write
 
 FORMAT = "gaft-adapter"
 VERSION = 1
@@ -58,17 +58,6 @@ def backbone_record(config: BackboneConfig, weights_sha256: str | None = None) -
         "weights_sha256": weights_sha256 if weights_sha256 is not None else config.weights_hash(),
         "architecture": {key: sizes[key] for key in ARCHITECTURE_KEYS},
     }
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def save_adapter(
@@ -101,8 +90,8 @@ def save_adapter(
     }
     text = json.dumps(record, indent=2, default=str)
     tensors = {name: value.detach().cpu().contiguous() for name, value in adapter.state_dict().items()}
-    _atomic_write(path, save_safetensors_bytes(tensors, metadata={METADATA_KEY: text}))
-    _atomic_write(json_path(path), (text + "\n").encode())
+    atomic_write(path, save_safetensors_bytes(tensors, metadata={METADATA_KEY: text}))
+    atomic_write(json_path(path), (text + "\n").encode())
     return path
 
 

@@ -105,6 +105,7 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from gaft.data.rgbd import DatasetError, TraversalSet
+    from gaft.io import write_json
     from gaft.priors.cache import (
         PRIOR_JSON,
         SUMMARY_JSON,
@@ -112,7 +113,6 @@ def run(args: argparse.Namespace) -> int:
         differing_keys,
         prior_file,
         read_record,
-        write_json,
     )
     from gaft.priors.variants import build_prior
     from gaft.registry import RegistryError

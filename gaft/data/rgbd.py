@@ -19,7 +19,6 @@ import io
 import json
 import math
 import os
-import tempfile
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +27,7 @@ import cv2
 import numpy as np
 
 from gaft.data.preprocess import Intrinsics
+from gaft.io import atomic_write
 
 MANIFEST = "manifest.csv"
 DEFAULT_CAMERA = "camera.json"
@@ -125,23 +125,10 @@ def write_camera(path: str | os.PathLike, intrinsics: Intrinsics, width: int, he
     """Write a camera file in the format :func:`load_camera` reads (atomically)."""
     data = {"fx": intrinsics.fx, "fy": intrinsics.fy, "cx": intrinsics.cx, "cy": intrinsics.cy,
             "width": int(width), "height": int(height), "depth_scale": depth_scale, "depth_max": depth_max}
-    atomic_write_text(path, json.dumps(data, indent=2) + "\n")
+    atomic_write(path, json.dumps(data, indent=2) + "\n")
 
 
 # files ----------------------------------------------------------------------------------------
-
-
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    """Write ``text`` to a temporary file beside ``path`` and move it into place."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", newline="") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _decode(path: Path, what: str) -> np.ndarray:
@@ -417,4 +404,4 @@ def write_manifest(path: str | os.PathLike, pairs: list[tuple[str, str, str]], w
     writer.writerow(["rgb", "depth", "sequence"] if with_sequence else ["rgb", "depth"])
     for rgb, depth, sequence in pairs:
         writer.writerow([rgb, depth, sequence] if with_sequence else [rgb, depth])
-    atomic_write_text(path, buffer.getvalue())
+    atomic_write(path, buffer.getvalue())

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from gaft.evaluation.features import FeatureFileError, FeatureTable, load_features, save_features
-from gaft.evaluation.protocol import write_atomic
+from gaft.io import atomic_write
 
 CACHE_FORMAT = 1
 
@@ -78,6 +78,6 @@ class FeatureCache:
     def put(self, key: str, table: FeatureTable, record: Mapping[str, Any]) -> Path:
         """Store ``table`` under ``key`` with the ``record`` the key was made from; returns the .npz path."""
         path = save_features(self.path(key), table)
-        write_atomic(self.record_path(key), json.dumps({"cache_format": CACHE_FORMAT, **record}, indent=2,
+        atomic_write(self.record_path(key), json.dumps({"cache_format": CACHE_FORMAT, **record}, indent=2,
                                                        sort_keys=True) + "\n")
         return path

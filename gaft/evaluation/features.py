@@ -22,14 +22,14 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from gaft.io import atomic_open
 
 REQUIRED_KEYS = ("features", "label", "scenario", "source", "is_augmented", "frame_id")
 OPTIONAL_KEYS = ("sequence", "meta_json")
@@ -239,14 +239,8 @@ def save_features(path: str | Path, table: FeatureTable) -> Path:
     }
     if table.sequence is not None:
         arrays["sequence"] = table.sequence.astype(str)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:  # a file object: np.savez would append ".npz" to a name
-            np.savez(handle, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_open(path) as handle:  # a file object: np.savez would append ".npz" to a name
+        np.savez(handle, **arrays)
     return path
 
 

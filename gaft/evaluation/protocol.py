@@ -29,8 +29,6 @@ import csv
 import io
 import json
 import math
-import os
-import tempfile
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,6 +40,7 @@ from gaft.evaluation.features import FeatureTable, load_features
 from gaft.evaluation.metrics import always_positive_fbeta, best_threshold, confusion, stratified_random_fbeta
 from gaft.evaluation.splits import LosoSplitter, Split
 from gaft.heads.probe import ProbeConfig, fit_probes, fit_probes_sequential
+from gaft.io import atomic_write
 
 PROTOCOL_FILE = "protocol.json"
 RESULTS_FILE = "results.csv"
@@ -71,19 +70,6 @@ SUMMARY_PASSTHROUGH = ("group", "setting", "table")  # read by the report when p
 
 class ProtocolError(ValueError):
     """The output directory holds an evaluation with other settings, or a setting is invalid."""
-
-
-def write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file in the same folder and ``os.replace``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", newline="") as handle:
-            handle.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 # one chunk of repetitions -----------------------------------------------------------------------
@@ -394,7 +380,7 @@ def run_protocol(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     _check_settings(out, settings)
-    write_atomic(
+    atomic_write(
         out / PROTOCOL_FILE,
         json.dumps({"settings": settings, "repetitions": int(repetitions), "columns": list(RESULT_COLUMNS)}, indent=2),
     )
@@ -436,7 +422,7 @@ def run_protocol(
     notes += [str(n) for n in meta.get("notes", []) if isinstance(meta.get("notes"), list)]
     notes += [str(n) for n in notes_extra]
     summary = summarise(rows, table, settings, repetitions, header, notes)
-    write_atomic(out / SUMMARY_FILE, json.dumps(summary, indent=2))
+    atomic_write(out / SUMMARY_FILE, json.dumps(summary, indent=2))
     if writer is not None:
         _log_hparams(writer, settings, summary)
         writer.close()
@@ -457,7 +443,7 @@ def _run_chunks(table, splitter, rows, out, repetitions, folds, beta, probe, chu
             result = evaluate_chunk(table, splits, folds, beta, probe, backend, device)
             keep = [r for r in result.rows if start <= r["repetition"] < repetitions]
             rows.extend(keep)
-            write_atomic(out / RESULTS_FILE, _results_text(rows))
+            atomic_write(out / RESULTS_FILE, _results_text(rows))
             if writer is not None:
                 _log_chunk(writer, rows, keep, result, splitter.scenarios)
             if bar is not None:
@@ -500,7 +486,7 @@ def _run_per_split(frames, splitter, features_for, rows, out, repetitions, folds
             scores.update(result.test_scores)
             rows = sorted([*rows, *result.rows], key=lambda r: (r["repetition"], r["direction"]))
             done.add((rep, sp.direction))
-            write_atomic(out / RESULTS_FILE, _results_text(rows))
+            atomic_write(out / RESULTS_FILE, _results_text(rows))
         if writer is not None and new and all((rep, d) in done for d in range(splitter.k)):
             _log_chunk(writer, rows, [r for r in rows if r["repetition"] == rep], ChunkOutput(new, scores),
                        splitter.scenarios)

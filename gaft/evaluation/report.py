@@ -12,7 +12,6 @@ import csv
 import io
 import json
 import math
-import os
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
@@ -35,28 +34,12 @@ from gaft.evaluation.stats import (
     run_stats,
     summarise,
 )
+from gaft.io import atomic_write
 
 CI_LEVEL = 0.95
 
 
 # output helpers -----------------------------------------------------------------------------------
-
-
-def write_atomic(path: Path, data: bytes | str) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    payload = data.encode() if isinstance(data, str) else data
-    try:
-        with open(tmp, "wb") as handle:
-            handle.write(payload)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def _csv_text(rows: Sequence[dict[str, Any]], columns: Sequence[str]) -> str:
@@ -809,13 +792,13 @@ def build_report(
         ("paired", PAIRED_COLUMNS, paired),
     ):
         files[f"{name}.md"] = out / f"{name}.md"
-        write_atomic(files[f"{name}.md"], markdown[name])
+        atomic_write(files[f"{name}.md"], markdown[name])
         files[f"{name}.csv"] = out / f"{name}.csv"
-        write_atomic(files[f"{name}.csv"], _csv_text(rows, columns))
+        atomic_write(files[f"{name}.csv"], _csv_text(rows, columns))
     files["figure2.png"] = out / "figure2.png"
-    write_atomic(files["figure2.png"], png)
+    atomic_write(files["figure2.png"], png)
     files["report.md"] = out / "report.md"
-    write_atomic(
+    atomic_write(
         files["report.md"],
         _report_markdown(evaluations, markdown, refs, reference, draws, seed, protocol, summary_notes, report_notes),
     )
@@ -834,5 +817,5 @@ def build_report(
         "files": {k: str(v) for k, v in files.items()},
     }
     result = _jsonable(result)
-    write_atomic(files["report.json"], json.dumps(result, indent=2, allow_nan=False) + "\n")
+    atomic_write(files["report.json"], json.dumps(result, indent=2, allow_nan=False) + "\n")
     return result

@@ -11,10 +11,11 @@ from __future__ import annotations
 import io
 import json
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from gaft.io import atomic_write
 
 PRIOR_JSON = "prior.json"
 SUMMARY_JSON = "summary.json"
@@ -53,22 +54,6 @@ def read_record(out_dir: str | os.PathLike) -> dict | None:
         raise ValueError(f"{path} is not a readable prior record: {exc}") from exc
 
 
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def write_json(path: str | os.PathLike, data: dict) -> None:
-    atomic_write_bytes(path, (json.dumps(data, indent=2, sort_keys=False) + "\n").encode())
-
-
 def prior_file(out_dir: str | os.PathLike, frame_id: str) -> Path:
     return Path(out_dir) / f"{frame_id}.npz"
 
@@ -80,7 +65,7 @@ def write_prior(out_dir: str | os.PathLike, frame_id: str, prior: np.ndarray, va
     np.savez_compressed(buffer, prior=np.asarray(prior, dtype=np.float32), valid=np.asarray(valid, dtype=np.float32),
                         failure=np.array(failure or ""))
     path = prior_file(out_dir, frame_id)
-    atomic_write_bytes(path, buffer.getvalue())
+    atomic_write(path, buffer.getvalue())
     return path
 
 

@@ -7,7 +7,7 @@ import os
 
 import numpy as np
 
-from gaft.priors.cache import atomic_write_bytes
+from gaft.io import atomic_write
 
 
 def save_preview(path: str | os.PathLike, rgb: np.ndarray | None, depth: np.ndarray, result, title: str = "") -> None:
@@ -47,4 +47,4 @@ def save_preview(path: str | os.PathLike, rgb: np.ndarray | None, depth: np.ndar
         fig.suptitle(title)
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", bbox_inches="tight")
-    atomic_write_bytes(path, buffer.getvalue())
+    atomic_write(path, buffer.getvalue())

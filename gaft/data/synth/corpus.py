@@ -11,7 +11,6 @@ and in any order.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -31,6 +30,7 @@ from gaft.data.synth.render import (
 )
 from gaft.data.synth.scene import Scene, camera_pose, concat_cones, pitch_roll_from_normal, plane_in_camera
 from gaft.data.synth.textures import textures
+from gaft.io import atomic_write
 
 TRAVERSAL_CAMERA = CameraModel(fx=386.5, fy=386.5, cx=321.2, cy=238.9, width=640, height=480)
 # The rover's camera: lower, narrower (63° horizontal field of view) and 480×360, a different sensor
@@ -192,9 +192,7 @@ def write_png(path: Path, image: np.ndarray) -> None:
     ok, buf = cv2.imencode(".png", image, _PNG)
     if not ok:
         raise OSError(f"could not encode {path}")
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_bytes(buf.tobytes())
-    os.replace(tmp, path)
+    atomic_write(path, buf.tobytes())
 
 
 # ------------------------------------------------------------------------------------------- sequences

@@ -26,6 +26,7 @@ from gaft.data.synth.corpus import (
     traversal_plan,
     write_png,
 )
+from gaft.io import atomic_write
 
 VERSION = 2  # 2: the faster renderer (same scenes, different bytes); resuming a version-1 folder is refused
 PRESETS = {
@@ -65,12 +66,6 @@ def counts(settings: dict) -> dict:
     for name in ("log", "protrusion"):
         hz[name]["frames_per_run"] = [s.n_frames for s in seqs if s.kind == name]
     return {"traversal": {"frames": sum(s.n_frames for s in trav), "sequences": len(trav)}, "hazard": hz}
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def _csv_text(header, rows) -> str:
@@ -130,7 +125,7 @@ def generate(out_dir: str | os.PathLike, preset: str = "tiny", seed: int = 0, sc
         return finished
     for sub in ("traversal/rgb", "traversal/depth", "hazard/images"):
         (out / sub).mkdir(parents=True, exist_ok=True)
-    _atomic_text(out / _PENDING, json.dumps(settings, indent=2))
+    atomic_write(out / _PENDING, json.dumps(settings, indent=2))
 
     specs = plan(settings)
     total = sum(s.n_frames for s in specs)
@@ -166,7 +161,7 @@ def generate(out_dir: str | os.PathLike, preset: str = "tiny", seed: int = 0, sc
     meta["cameras"] = {"traversal": _camera_json(TRAVERSAL_CAMERA, depth=True), "hazard": _camera_json(HAZARD_CAMERA)}
     meta["elapsed_s"] = round(elapsed, 2)
     meta["frames_per_s"] = round(total / max(elapsed, 1e-9), 2)
-    _atomic_text(out / "synth.json", json.dumps(meta, indent=2))
+    atomic_write(out / "synth.json", json.dumps(meta, indent=2))
     (out / _PENDING).unlink(missing_ok=True)
     if preview:
         write_previews(out, preview)
@@ -207,14 +202,14 @@ def _write_tables(out: Path, specs: list[SequenceSpec], results: dict) -> None:
     trav = [results[s] for s in specs if s.corpus == "traversal"]
     haz = [results[s] for s in specs if s.corpus == "hazard"]
     t = out / "traversal"
-    _atomic_text(t / "manifest.csv", _csv_text(TRAVERSAL_HEADER, [r for res in trav for r in res["manifest"]]))
-    _atomic_text(t / "ground_truth.csv",
+    atomic_write(t / "manifest.csv", _csv_text(TRAVERSAL_HEADER, [r for res in trav for r in res["manifest"]]))
+    atomic_write(t / "ground_truth.csv",
                  _csv_text(GROUND_TRUTH_HEADER, [r for res in trav for r in res["ground_truth"]]))
-    _atomic_text(t / "camera.json", json.dumps(_camera_json(TRAVERSAL_CAMERA, depth=True), indent=2))
+    atomic_write(t / "camera.json", json.dumps(_camera_json(TRAVERSAL_CAMERA, depth=True), indent=2))
     h = out / "hazard"
-    _atomic_text(h / "manifest.csv", _csv_text(HAZARD_HEADER, [r for res in haz for r in res["manifest"]]))
-    _atomic_text(h / "boxes.csv", _csv_text(BOXES_HEADER, [r for res in haz for r in res["boxes"]]))
-    _atomic_text(h / "camera.json", json.dumps(_camera_json(HAZARD_CAMERA), indent=2))
+    atomic_write(h / "manifest.csv", _csv_text(HAZARD_HEADER, [r for res in haz for r in res["manifest"]]))
+    atomic_write(h / "boxes.csv", _csv_text(BOXES_HEADER, [r for res in haz for r in res["boxes"]]))
+    atomic_write(h / "camera.json", json.dumps(_camera_json(HAZARD_CAMERA), indent=2))
 
 
 # --------------------------------------------------------------------------------------------- previews
