@@ -6,7 +6,7 @@ on its adapter) and ``supervised`` (per seed: ``gaft supervised``). :func:`plan_
 :class:`Step` s with fixed output paths, so whether a step is finished is a file check
 (:func:`step_state`), and :func:`run_study` runs what is missing, then :func:`gaft.evaluation.report.build_report`.
 
-Each step runs in a child process (forked from the study process once Lightning is imported, on
+Each step runs in a child process (forked from a fork server once Lightning is imported, on
 Linux; a fresh ``python -m gaft`` elsewhere): Lightning, seeds, thread settings and warning filters of
 one step cannot leak into the next, memory is returned after every fit, and an interrupted step leaves
 only what its own atomic writes left, which is what resuming relies on. Forking saves the seconds an
@@ -503,7 +503,7 @@ Runner = Callable[[Sequence[str], Path | None], int]
 def run_gaft(argv: Sequence[str], log: Path | None) -> int:
     """Run ``gaft ARGV`` in a child process; its output goes to ``log`` (or this terminal). Returns its exit status.
 
-    On Linux the child is forked from this process once the heavy modules are imported (Lightning alone
+    On Linux the child is forked from a fork server that imported the heavy modules once (Lightning alone
     takes seconds to import, per step); elsewhere it is a fresh ``python -m gaft``.
     """
     if log is not None:
@@ -520,14 +520,9 @@ def run_gaft(argv: Sequence[str], log: Path | None) -> int:
         return subprocess.call(command, env=env, stdout=handle, stderr=subprocess.STDOUT)
 
 
-def _preload() -> None:
-    # imported once in the study process, so every forked step starts with them loaded
-    import lightning.pytorch  # noqa: F401
-    import lightning.pytorch.cli  # noqa: F401
-
-    import gaft.cli  # noqa: F401
-    import gaft.modules.features  # noqa: F401
-    import gaft.modules.stage1  # noqa: F401
+# Imported once by the fork server, so every step starts with them loaded. The server itself never runs
+# torch, so its children inherit no thread pools (forking a process whose OpenMP pool has run deadlocks).
+PRELOAD = ("lightning.pytorch", "lightning.pytorch.cli", "gaft.cli", "gaft.modules.features", "gaft.modules.stage1")
 
 
 def _child(argv: list[str], log: str | None) -> None:
@@ -553,8 +548,9 @@ def _child(argv: list[str], log: str | None) -> None:
 def _run_forked(argv: list[str], log: Path | None) -> int:
     import multiprocessing
 
-    _preload()
-    process = multiprocessing.get_context("fork").Process(target=_child, args=(argv, None if log is None else str(log)))
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(list(PRELOAD))
+    process = context.Process(target=_child, args=(argv, None if log is None else str(log)))
     process.start()
     try:
         process.join()

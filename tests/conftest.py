@@ -1,4 +1,17 @@
 import os
 
-# Tests run on the CPU with deterministic, single-threaded-friendly settings.
+import pytest
+
+# Tests run on the CPU.
 os.environ.setdefault("CUDA_VISIBLE_DEVICES", "")
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    """One intra-op thread for a module of tiny-tensor tests: extra threads only spin against each other."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

@@ -88,11 +88,10 @@ def test_an_ablation_file_overrides_one_value_and_the_model_uses_it(group, setti
         assert model.beta_kl == 0.05 and model.adapter._init_args["r"] == 32
 
 
-def test_stage2_records_the_ablation_for_table3(tmp_path):
+def test_stage2_records_the_ablation_for_table3(tmp_path, one_thread):
     """``gaft test --config configs/probe/gaft.yaml ... --model.group rank --model.setting 8`` → a Table 3 entry."""
     import json
 
-    import torch
     from test_supervised import make_shortcut_set
 
     from gaft.adapters import LoRAQKV
@@ -100,7 +99,6 @@ def test_stage2_records_the_ablation_for_table3(tmp_path):
     from gaft.backbone import BackboneConfig
     from gaft.evaluation.stats import load_runs
 
-    torch.set_num_threads(1)
     root = make_shortcut_set(tmp_path / "hazard", positives=4, normals=12)
     backbone = BackboneConfig(name="tiny", img_size=42)
     adapter = save_adapter(tmp_path / "rank8.safetensors", LoRAQKV(r=8).inject(backbone.build()), backbone)

@@ -15,7 +15,6 @@ import sys
 from pathlib import Path
 
 import pytest
-import torch
 import yaml
 from synth_fixtures import tiny_dataset
 
@@ -154,11 +153,10 @@ def test_frozen_controls_differ_from_rollout_only_by_pooling_method_and_folders(
     assert control == rollout
 
 
-def test_a_frozen_control_runs_alone(tmp_path, tiny):
+def test_a_frozen_control_runs_alone(tmp_path, tiny, one_thread):
     """``gaft test --config configs/probe/frozen_cls.yaml`` on the tiny set: CLS features, summary of frozen_cls."""
     import json
 
-    torch.set_num_threads(1)
     lightning_cli(["test", "--config", str(CONFIGS / "probe" / "frozen_cls.yaml"), "--data.root", str(tiny / "hazard"),
                    "--data.size", "42", "--data.num_workers", "0", "--data.variants", "2",
                    "--model.backbone.name", "tiny", "--model.backbone.img_size", "42",

@@ -15,13 +15,7 @@ from gaft.modules.features import HazardFeatureExtractor, ProtocolConfig
 SIZE = 42  # 3×3 patches of 14 px: fast, and still a real rollout over 10 tokens
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # tiny tensors: on a shared 2-core machine extra intra-op threads only spin against each other
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")

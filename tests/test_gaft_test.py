@@ -21,13 +21,7 @@ CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "probe"
 SIZE = 42
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # tiny tensors: on a shared 2-core machine extra intra-op threads only spin against each other
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")

@@ -16,14 +16,7 @@ from gaft.heads import (
 )
 from gaft.registry import HEADS
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # tiny tensors: thread synchronisation would cost more than the arithmetic on a shared machine
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_focal_loss_known_value_and_alpha():

@@ -3,7 +3,6 @@ import json
 
 import numpy as np
 import pytest
-import torch
 
 from gaft.evaluation.features import FeatureTable, synthetic_feature_table
 from gaft.evaluation.protocol import ProtocolError, run_protocol
@@ -14,13 +13,7 @@ FAST = ProbeConfig(steps=80, lr=5e-2)
 SMALL = {"positives": {"log": 12, "protrusion": 10}, "normals": 150, "variants": 4, "dim": 16}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # tiny tensors: thread synchronisation would cost more than the arithmetic on a shared machine
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _table(signal="none", seed=0, **kw):

@@ -38,31 +38,12 @@ import numpy as np
 
 from gaft.evaluation.features import FeatureTable, load_features
 from gaft.evaluation.metrics import always_positive_fbeta, best_threshold, confusion, stratified_random_fbeta
+from gaft.evaluation.schema import RESULT_COLUMNS, RESULTS_FILE, SUMMARY_FILE
 from gaft.evaluation.splits import LosoSplitter, Split
 from gaft.heads.probe import ProbeConfig, fit_probes, fit_probes_sequential
 from gaft.io import atomic_write
 
 PROTOCOL_FILE = "protocol.json"
-RESULTS_FILE = "results.csv"
-SUMMARY_FILE = "summary.json"
-RESULT_COLUMNS = (
-    "repetition",
-    "direction",
-    "heldout_scenario",
-    "split_id",
-    "threshold",
-    "tp",
-    "fp",
-    "fn",
-    "tn",
-    "f2",
-    "recall",
-    "precision",
-    "inner_cv_f2",
-    "outer_train_f2",
-    "predicted_positive_rate",
-    "zero_recall",
-)
 SUMMARY_METRICS = ("f2", "recall", "precision", "inner_cv_f2", "outer_train_f2", "predicted_positive_rate")
 BACKENDS = ("batched", "sequential")
 SUMMARY_PASSTHROUGH = ("group", "setting", "table")  # read by the report when present in the features' meta

@@ -23,27 +23,9 @@ from typing import Any
 
 import numpy as np
 
+from gaft.evaluation.schema import RESULT_COLUMNS, RESULTS_FILE, SUMMARY_FILE
+
 NO_RUN = -1  # run index of methods evaluated without Stage-1 runs (summary "run": null)
-RESULTS_FILE = "results.csv"
-SUMMARY_FILE = "summary.json"
-RESULT_COLUMNS = (
-    "repetition",
-    "direction",
-    "heldout_scenario",
-    "split_id",
-    "threshold",
-    "tp",
-    "fp",
-    "fn",
-    "tn",
-    "f2",
-    "recall",
-    "precision",
-    "inner_cv_f2",
-    "outer_train_f2",
-    "predicted_positive_rate",
-    "zero_recall",
-)
 TEXT_COLUMNS = ("direction", "heldout_scenario", "split_id")
 METRIC_COLUMNS = tuple(c for c in RESULT_COLUMNS if c not in TEXT_COLUMNS and c != "repetition")
 SUMMARY_KEYS = ("method", "run", "adapter_params", "protocol", "references")
