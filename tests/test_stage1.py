@@ -60,6 +60,27 @@ def test_losses_at_init_and_one_backbone(traversal):
     assert trainable == {id(p) for p in module.adapter.parameters()}
 
 
+def test_failed_prior_leaves_l_geo_but_not_l_kl(traversal):
+    module = _module()
+    with torch.no_grad():
+        for name, param in module.adapter.named_parameters():
+            if "lora_B" in name:
+                param.normal_(0.0, 0.5)  # move the adapted model away from the frozen one
+    batch = _data(traversal).preview_batch(2)
+    assert bool(batch["ok"].all()) and bool(batch["has_image"].all())
+    full = module.compute_losses(batch)
+    keep = torch.tensor([0.0, 1.0])[:, None, None]  # frame 0's prior failed: W_valid ≡ 0
+    failed = {**batch, "ok": torch.tensor([False, True]), "valid": batch["valid"] * keep}
+    partial = module.compute_losses(failed)
+    assert full["loss_kl"].item() > 1e-6
+    assert partial["loss_kl"].item() == pytest.approx(full["loss_kl"].item(), rel=1e-6)  # the image still counts
+    expected, _ = geo_loss(full["R"][1:], batch["prior"][1:], batch["valid"][1:])
+    assert partial["loss_geo"].item() == pytest.approx(expected.item(), rel=1e-5)  # only frame 1 in L_geo
+    unread = {**failed, "has_image": torch.tensor([False, True])}
+    one = module.compute_losses(unread)
+    assert one["loss_kl"].item() != pytest.approx(full["loss_kl"].item(), rel=1e-6)
+
+
 def test_training_lowers_geo_loss_and_optimises_only_the_adapter(traversal, tmp_path):
     module = _module()
     frozen = {k: v.clone() for k, v in module.backbone.state_dict().items() if "lora_" not in k}

@@ -3,13 +3,14 @@
 Each item is one frame after the shared preprocessing (SPEC §3) with its prior (SPEC §4)::
 
     {"image": [3, S, S] float32 normalised RGB, "prior": [S, S] M*, "valid": [S, S] W_valid,
-     "ok": bool, "frame_id": str, "reason": str}
+     "ok": bool, "has_image": bool, "frame_id": str, "reason": str}
 
 The prior is computed in the loader workers (``prior_cache: null``) or read from the output folder of
 ``gaft prior`` (``prior_cache: DIR``); a folder whose ``prior.json`` records other prior parameters
 or other preprocessing is refused. A frame whose prior failed, or whose files cannot be read, stays
-in its batch with ``ok = False`` and W_valid ≡ 0: the Stage 1 module leaves it out of the loss and
-counts it (by ``reason``) in the log, so a bad frame never stops an epoch.
+in its batch with ``ok = False`` and W_valid ≡ 0: the Stage 1 module leaves it out of L_geo (and out of
+L_KL when its files could not be read, ``has_image = False``) and counts it (by ``reason``) in the log,
+so a bad frame never stops an epoch.
 
 Splits: whole sequences go to validation (``val_frac`` of them, drawn with ``split_seed``); frames
 without a sequence are each their own group. Training order: a permutation per epoch drawn from
@@ -124,7 +125,7 @@ class TraversalDataset(Dataset):
     def _empty(self, frame_id: str, reason: str) -> dict[str, Any]:
         s = self.size
         return {"image": torch.zeros(3, s, s), "prior": torch.zeros(s, s), "valid": torch.zeros(s, s),
-                "ok": False, "frame_id": frame_id, "reason": reason}
+                "ok": False, "has_image": False, "frame_id": frame_id, "reason": reason}
 
     def __getitem__(self, item: int) -> dict[str, Any]:
         index = self.indices[item]
@@ -153,6 +154,7 @@ class TraversalDataset(Dataset):
             "valid": torch.from_numpy(np.ascontiguousarray(valid, dtype=np.float32) if ok
                                       else np.zeros_like(valid, dtype=np.float32)),
             "ok": ok,
+            "has_image": True,
             "frame_id": frame_id,
             "reason": reason,
         }

@@ -122,7 +122,8 @@ class GeoAnchoredAdaptation(pl.LightningModule):
     def compute_losses(self, batch: dict[str, Any]) -> dict[str, Tensor]:
         """``loss``, ``loss_geo``, ``loss_kl``, ``geo_images`` of a batch, and ``R [B, H, W]``.
 
-        Frames with ``ok = False`` (failed prior, unreadable files) are left out of both terms.
+        Frames with ``ok = False`` (failed prior, unreadable files) are left out of L_geo (SPEC §4); L_KL needs
+        only the image, so it leaves out just the frames whose files could not be read (``has_image = False``).
         """
         images, prior = batch["image"], batch["prior"]  # [B, 3, S, S], [B, S, S]
         ok = batch["ok"].to(torch.bool)  # [B]
@@ -131,7 +132,7 @@ class GeoAnchoredAdaptation(pl.LightningModule):
             z_frozen = self.backbone(images).cls  # [B, D], fused attention
         z_adapt, R = self.rollout(images, tuple(prior.shape[-2:]))
         loss_geo, geo_images = geo_loss(R, prior, valid)
-        loss_kl = kl_loss(z_frozen, z_adapt, ok)
+        loss_kl = kl_loss(z_frozen, z_adapt, batch["has_image"].to(torch.bool))
         return {"loss": loss_geo + self.beta_kl * loss_kl, "loss_geo": loss_geo, "loss_kl": loss_kl,
                 "geo_images": geo_images, "R": R}
 
