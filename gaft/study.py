@@ -526,6 +526,11 @@ PRELOAD = ("lightning.pytorch", "lightning.pytorch.cli", "gaft.cli", "gaft.modul
 
 
 def _child(argv: list[str], log: str | None) -> None:
+    import multiprocessing
+
+    # a fork-server child inherits "forkserver" as its start method; its own data-loader workers should fork
+    # from it as usual (a new fork server would import the whole stack again for every loader)
+    multiprocessing.set_start_method("fork", force=True)
     if log is not None:
         fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_APPEND)
         os.dup2(fd, 1)
