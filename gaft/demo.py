@@ -2,7 +2,7 @@
 
 1. ``gaft synth --out synth/small --preset small --workers 2`` (returns at once when the set is complete);
 2. ``gaft study --config configs/study/demo.yaml`` (resumable: a second demo skips what is done);
-3. prints where the report is, and the wall-clock and CPU time of the whole.
+3. prints where the report is, and the wall-clock time of the whole.
 
 Run it from the repository root: the study file and the configs it names are paths relative to it.
 """
@@ -18,11 +18,6 @@ from pathlib import Path
 
 SYNTH_DIR = "synth/small"
 STUDY_FILE = "configs/study/demo.yaml"
-
-
-def _cpu_seconds() -> float:
-    t = os.times()  # children count once they have been waited for: the synth pool and every study step
-    return t.user + t.system + t.children_user + t.children_system
 
 
 def _duration(seconds: float) -> str:
@@ -47,7 +42,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not Path(args.study).is_file():
         print(f"gaft demo: {args.study} not found: run the demo from the repository root (make demo)", file=sys.stderr)
         return 2
-    wall0, cpu0 = time.perf_counter(), _cpu_seconds()
+    wall0 = time.perf_counter()
     try:
         data = {"data.traversal": f"{args.synth}/traversal", "data.hazard": f"{args.synth}/hazard"}
         study = load_study(args.study, data)
@@ -80,15 +75,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         console.print("demo interrupted; run it again to continue where it stopped")
         return 130
 
-    wall, cpu = time.perf_counter() - wall0, _cpu_seconds() - cpu0
+    wall = time.perf_counter() - wall0
     console.rule("demo")
     if outcome.report_dir is not None:
         console.print(f"report:  {outcome.report_dir / 'report.md'}")
         console.print(f"figure:  {outcome.report_dir / 'figure2.png'}")
         console.print(f"tables:  {outcome.report_dir}/table{{1,2,3}}.md, paired.md (CSV beside them)")
     console.print(f"runs:    {study.out} (TensorBoard: tensorboard --logdir {study.out})")
-    console.print(f"time:    {_duration(wall)} wall clock (synth {_duration(synth_wall)}), {_duration(cpu)} CPU "
-                  f"on {os.cpu_count()} cores")
+    # wall clock only: the study's steps are children of its fork server, so this process cannot sum their CPU
+    console.print(f"time:    {_duration(wall)} wall clock (synth {_duration(synth_wall)}) on {os.cpu_count()} cores")
     return 0 if outcome.complete else 1
 
 
