@@ -40,16 +40,10 @@ def _lightning_cli_class():
             # SPEC §8: bf16-mixed on a GPU, fp32 on the CPU; one config file serves both
             config = self.config[self.subcommand] if self.subcommand else self.config
             trainer = config.get("trainer")
-            if trainer is None or trainer.get("precision") != "bf16-mixed":
-                return
-            accelerator = trainer.get("accelerator")
-            import torch
+            if trainer is not None:
+                from gaft.modules.precision import effective_precision
 
-            if accelerator == "cpu" or (accelerator in ("auto", None) and not torch.cuda.is_available()):
-                from lightning.pytorch.utilities import rank_zero_info
-
-                trainer["precision"] = "32-true"
-                rank_zero_info("gaft: no GPU in use, so trainer.precision bf16-mixed runs as 32-true (fp32)")
+                trainer["precision"] = effective_precision(trainer.get("precision"), trainer.get("accelerator"))
 
     return GaftCLI
 

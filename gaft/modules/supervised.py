@@ -57,6 +57,7 @@ from gaft.heads.pooling import POOLING_MODES, pool_features
 from gaft.heads.probe import AffineProbe
 from gaft.modules.features import HazardFeatureExtractor, ProtocolConfig
 from gaft.modules.losses import warmup_cosine
+from gaft.modules.precision import effective_precision
 
 log = logging.getLogger(__name__)
 
@@ -219,16 +220,9 @@ def pair_seed(seed: int, repetition: int, direction: int) -> int:
     return int(np.random.SeedSequence([int(seed), int(repetition), int(direction)]).generate_state(1)[0])
 
 
-def resolve_precision(trainer: dict[str, Any], announce: bool = True) -> dict[str, Any]:
-    """SPEC §8: ``bf16-mixed`` on a GPU, fp32 on the CPU, so one config file serves both."""
-    if trainer.get("precision") != "bf16-mixed":
-        return trainer
-    accelerator = trainer.get("accelerator", "auto")
-    if accelerator == "cpu" or (accelerator in ("auto", None) and not torch.cuda.is_available()):
-        if announce:
-            rank_zero_info("gaft: no GPU in use, so trainer.precision bf16-mixed runs as 32-true (fp32)")
-        return {**trainer, "precision": "32-true"}
-    return trainer
+def _with_precision(trainer: dict[str, Any], announce: bool = True) -> dict[str, Any]:
+    precision = effective_precision(trainer.get("precision"), trainer.get("accelerator", "auto"), announce)
+    return {**trainer, "precision": precision} if "precision" in trainer else trainer
 
 
 class SupervisedBaseline:
@@ -333,7 +327,7 @@ class SupervisedBaseline:
             "backbone": {**asdict(self.backbone), "weights": None, "weights_sha256": self.weights_sha256},
             "adapter": self.adapter_spec,
             "training": asdict(self.training),
-            "trainer": {k: v for k, v in resolve_precision(self.trainer_args, announce=False).items()
+            "trainer": {k: v for k, v in _with_precision(self.trainer_args, announce=False).items()
                         if k not in COSMETIC_TRAINER_KEYS},
             "batch_size": int(data.batch_size),
             "data": {"variants": int(data.variants), "augment_seed": int(data.augment_seed), "size": int(data.size),
@@ -375,7 +369,7 @@ class SupervisedBaseline:
             from lightning.pytorch.loggers import TensorBoardLogger
 
             logger = TensorBoardLogger(save_dir=str(folder), name="tensorboard", version="", default_hp_metric=False)
-        trainer = pl.Trainer(**resolve_precision(self.trainer_args), logger=logger, enable_checkpointing=False,
+        trainer = pl.Trainer(**_with_precision(self.trainer_args), logger=logger, enable_checkpointing=False,
                              default_root_dir=str(folder))
         trainer.fit(module, train_dataloaders=loader)
         loss = trainer.callback_metrics.get("train/loss_epoch")
@@ -464,5 +458,4 @@ __all__ = [
     "SupervisedBaseline",
     "SupervisedTraining",
     "pair_seed",
-    "resolve_precision",
 ]
