@@ -7,7 +7,7 @@ import sys
 from collections.abc import Sequence
 
 LIGHTNING_COMMANDS = {
-    "fit": "train a model (Stage 1 adaptation, supervised baselines) from a config",
+    "fit": "train a model from a config (Stage 1 geo-anchored adaptation)",
     "validate": "run the validation loop of a config",
     "test": "run the test loop of a config (Stage 2: the repeated-LOSO hazard protocol)",
     "predict": "run the predict loop of a config (e.g. extract features)",
