@@ -1,4 +1,5 @@
 import os
+import sys
 
 import pytest
 
@@ -15,3 +16,11 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def plain_argv():
+    """``sys.argv`` without pytest's arguments, which LightningCLI would warn about beside ``args=``."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(sys, "argv", ["gaft"])
+        yield

@@ -2,7 +2,6 @@
 
 import csv
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -21,23 +20,13 @@ CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "probe"
 SIZE = 42
 
 
-pytestmark = pytest.mark.usefixtures("one_thread")
-
-
 @pytest.fixture(scope="module")
 def hazard_root(tmp_path_factory):
     return make_hazard_set(tmp_path_factory.mktemp("hz"))  # 6 log + 6 protrusion positives, 18 normals
 
 
-pytestmark = pytest.mark.filterwarnings("ignore::gaft.backbone.RandomInitWarning")
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _plain_argv():
-    # sys.argv holds pytest's arguments, which LightningCLI would warn about beside args=
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(sys, "argv", ["gaft"])
-        yield
+pytestmark = [pytest.mark.filterwarnings("ignore::gaft.backbone.RandomInitWarning"),
+              pytest.mark.usefixtures("one_thread", "plain_argv")]
 
 
 def _args(config: str, root: Path, out: Path, cache: Path, *extra: str) -> list[str]:

@@ -3,7 +3,6 @@
 import csv
 import json
 import logging
-import sys
 from pathlib import Path
 
 import cv2
@@ -26,17 +25,8 @@ BASELINES = REPO / "configs" / "baselines"
 SIZE = 42
 pytestmark = [pytest.mark.filterwarnings("ignore::gaft.backbone.RandomInitWarning"),
               pytest.mark.filterwarnings("ignore::UserWarning"),
-              pytest.mark.filterwarnings("ignore::lightning.fabric.utilities.warnings.PossibleUserWarning")]
-
-
-pytestmark = pytest.mark.usefixtures("one_thread")
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _plain_argv():
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(sys, "argv", ["gaft"])
-        yield
+              pytest.mark.filterwarnings("ignore::lightning.fabric.utilities.warnings.PossibleUserWarning"),
+              pytest.mark.usefixtures("one_thread", "plain_argv")]
 
 
 def make_shortcut_set(root: Path, positives: int = 6, normals: int = 24, shift: int = 70, seed: int = 0) -> Path:
