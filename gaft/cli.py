@@ -96,6 +96,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"gaft: unknown command {argv[0]!r}; known commands: {known}", file=sys.stderr)
         return 2
     module = commands[argv[0]]
+    if hasattr(module, "add_arguments") or hasattr(module, "VERBS"):
+        from gaft.commands import run_command
+
+        return run_command(argv[0], module, argv[1:])
     if callable(getattr(module, "main", None)):
         # a command with its own parser (e.g. jsonargparse, for class_path configs) takes the raw arguments
         return int(module.main(argv[1:]) or 0)

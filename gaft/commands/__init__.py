@@ -1,24 +1,40 @@
-"""Extra ``gaft`` commands beside LightningCLI's fit/validate/test/predict.
+"""Extra ``gaft`` commands beside LightningCLI's fit/validate/test/predict: one module per command.
 
-Each module in this package is one command. It defines:
+Every command is a jsonargparse parser, so each takes ``--config FILE`` (YAML, several merge in order),
+``--print_config`` and dotted overrides in one flag style (``--protocol.repetitions 10``), like the
+Lightning commands. A command module defines:
 
-- ``NAME: str`` (defaults to the module name) and ``HELP: str``, a one-line description;
-- ``configure(parser: argparse.ArgumentParser) -> None`` adding its arguments;
-- ``run(args: argparse.Namespace) -> int | None`` doing the work (import heavy modules inside);
-- or, instead of ``configure``/``run``, ``main(argv: list[str]) -> int``, which receives the raw arguments
-  (for commands with their own parser, e.g. jsonargparse for ``class_path`` configs).
+- ``HELP: str``, its one-line description (``gaft --help`` lists it); the module docstring is the long help;
+- ``add_arguments(parser)``: adds its arguments to a ``jsonargparse.ArgumentParser`` that already has
+  ``--config``; arguments come from the dataclasses and signatures the code itself uses
+  (``parser.add_class_arguments(ProtocolConfig, "protocol")``), so defaults live in one place;
+- ``run(cfg) -> int``: does the work from the parsed ``jsonargparse.Namespace`` (import heavy modules inside);
 
-Modules are discovered by name, so adding a command is adding a file.
+or, for a command with verbs (``gaft data index``), ``VERBS: dict[name, Verb]`` instead of the two functions.
+Modules are found by name, so adding a command is adding a file; ``NAME`` overrides the module name.
 """
 
 from __future__ import annotations
 
 import importlib
 import pkgutil
+from collections.abc import Callable
+from dataclasses import dataclass
 from types import ModuleType
+from typing import Any
+
+
+@dataclass(frozen=True)
+class Verb:
+    """One verb of a command: ``gaft COMMAND VERB [options]``."""
+
+    help: str
+    add_arguments: Callable[[Any], None]
+    run: Callable[[Any], int | None]
 
 
 def discover() -> dict[str, ModuleType]:
+    """``{command name: module}`` of every command module in this package."""
     commands: dict[str, ModuleType] = {}
     for info in pkgutil.iter_modules(__path__):
         if info.name.startswith("_"):
@@ -26,3 +42,39 @@ def discover() -> dict[str, ModuleType]:
         module = importlib.import_module(f"{__name__}.{info.name}")
         commands[getattr(module, "NAME", info.name)] = module
     return dict(sorted(commands.items()))
+
+
+def new_parser(prog: str, description: str | None):
+    """A jsonargparse parser with ``--config`` (and so ``--print_config``), as every command has."""
+    from jsonargparse import ActionConfigFile, ArgumentParser
+
+    parser = ArgumentParser(prog=prog, description=description, default_meta=False, exit_on_error=True)
+    parser.add_argument("--config", action=ActionConfigFile, help="config file(s) (YAML), merged in order")
+    return parser
+
+
+def build_parser(name: str, module: ModuleType):
+    """The parser of ``gaft NAME``: the module's arguments, or one sub-parser per verb."""
+    description = (module.__doc__ or getattr(module, "HELP", "")).strip() or None
+    parser = new_parser(f"gaft {name}", description)
+    verbs: dict[str, Verb] | None = getattr(module, "VERBS", None)
+    if verbs:
+        sub = parser.add_subcommands(dest="verb", required=True)
+        for verb, spec in verbs.items():
+            child = new_parser(f"gaft {name} {verb}", spec.help)
+            spec.add_arguments(child)
+            sub.add_subcommand(verb, child, help=spec.help)
+    else:
+        module.add_arguments(parser)
+    return parser
+
+
+def run_command(name: str, module: ModuleType, argv: list[str]) -> int:
+    """Parse ``argv`` with the command's parser and run it; returns the exit status."""
+    parser = build_parser(name, module)
+    cfg = parser.parse_args(argv)
+    verbs: dict[str, Verb] | None = getattr(module, "VERBS", None)
+    if verbs:
+        verb = cfg.verb
+        return int(verbs[verb].run(cfg[verb]) or 0)
+    return int(module.run(cfg) or 0)
