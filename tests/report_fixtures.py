@@ -14,7 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from gaft.evaluation.stats import NO_RUN, RESULT_COLUMNS, Evaluations
+from gaft.evaluation.evaluations import NO_RUN, Evaluations
+from gaft.evaluation.schema import RESULT_COLUMNS
 
 REPETITIONS = 4
 DIRECTIONS = ("0", "1")

@@ -10,16 +10,17 @@ import numpy as np
 import pytest
 from report_fixtures import evaluations, split_id, write_run
 
+from gaft.evaluation.evaluations import NO_RUN
+from gaft.evaluation.runs import RunDirectoryError, load_runs
+from gaft.evaluation.schema import ResultsFileError, read_results
 from gaft.evaluation.stats import (
-    NO_RUN,
     PairingError,
-    RunDirectoryError,
     bootstrap_distribution,
     hierarchical_bootstrap,
-    load_runs,
     pad_groups,
     paired_differences,
-    summarise,
+    repetition_mean_sd,
+    run_and_method_stats,
 )
 
 
@@ -35,7 +36,7 @@ def _rows(label, run, f2_by_rep, seed=0):
 def test_within_and_between_run_sd_on_a_hand_example():
     # run 0: repetition scores 0.1, 0.3 (mean 0.2, SD sqrt(0.02)); run 1: 0.5, 0.9 (mean 0.7, SD sqrt(0.08))
     ev = evaluations(_rows("m", 0, [(0.1, 0.1), (0.2, 0.4)]) + _rows("m", 1, [(0.6, 0.4), (1.0, 0.8)]))
-    runs, methods = summarise(ev, "f2")
+    runs, methods = run_and_method_stats(ev, "f2")
     order = np.argsort(runs.run)
     np.testing.assert_allclose(runs.mean[order], [0.2, 0.7])
     np.testing.assert_allclose(runs.sd[order], [math.sqrt(0.02), math.sqrt(0.08)])
@@ -48,9 +49,19 @@ def test_within_and_between_run_sd_on_a_hand_example():
     assert row["n_runs"] == 2 and row["n_repetitions"] == 2
 
 
+def test_repetition_mean_sd_is_the_run_statistic_of_one_run():
+    f2 = [(0.1, 0.1), (0.2, 0.4), (0.35, 0.25)]  # repetition scores 0.1, 0.3, 0.3
+    runs, _ = run_and_method_stats(evaluations(_rows("m", 0, f2)), "f2")
+    values = np.array([v for pair in f2 for v in pair])
+    mean, sd = repetition_mean_sd(values, np.repeat([0, 1, 2], 2))
+    assert (mean, sd) == (runs.mean[0], runs.sd[0])  # the same bits, not only close
+    assert mean == pytest.approx(0.7 / 3) and sd == pytest.approx(np.std([0.1, 0.3, 0.3], ddof=1))
+    assert math.isnan(repetition_mean_sd(np.array([0.2, 0.4]), np.array([0, 0]))[1])  # one repetition: no SD
+
+
 def test_method_without_runs_reports_sd_over_repetitions():
     ev = evaluations(_rows("frozen_rollout", None, [(0.04, 0.06), (0.08, 0.08), (0.02, 0.02)]))
-    row = summarise(ev, "f2")[1].row("frozen_rollout")
+    row = run_and_method_stats(ev, "f2")[1].row("frozen_rollout")
     assert row["mean"] == pytest.approx(0.05)
     assert math.isnan(row["sd_between"])
     assert row["sd"] == pytest.approx(np.std([0.05, 0.08, 0.02], ddof=1))
@@ -173,6 +184,22 @@ def test_load_runs_reads_the_run_directory_contract(tmp_path):
     assert sorted(ev.labels()) == ["frozen_rollout", "gaft_qkv_mlp"]  # "frozen" is an alias
     assert len(ev) == 16
     assert set(ev.run[ev.label == "frozen_rollout"]) == {NO_RUN}
+
+
+def test_read_results_types_every_column(tmp_path):
+    run = write_run(tmp_path, "gaft_qkv", 0, base=0.3)
+    rows = read_results(run / "results.csv")
+    assert len(rows) == 8
+    first = rows[0]
+    assert (first["repetition"], first["direction"], first["tp"], first["zero_recall"]) == (0, 0, 30, 0)
+    assert all(type(first[c]) is int for c in ("repetition", "direction", "tp", "fp", "fn", "tn", "zero_recall"))
+    assert first["heldout_scenario"] == "log" and first["split_id"] == split_id(0, 0, "0")
+    assert first["f2"] == pytest.approx(0.3 - 0.03 + 0.02) and type(first["threshold"]) is float
+    lines = (run / "results.csv").read_text().splitlines()
+    lines[2] = lines[2].replace(",30,", ",many,", 1)  # tp of the second evaluation
+    (run / "results.csv").write_text("\n".join(lines) + "\n")
+    with pytest.raises(ResultsFileError, match=r"results\.csv, line 3, column 'tp': expected an integer, got 'many'"):
+        read_results(run / "results.csv")
 
 
 def test_loader_errors_name_the_file_and_what_was_expected(tmp_path):

@@ -24,7 +24,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from gaft.evaluation.report import build_report
-    from gaft.evaluation.stats import RunDirectoryError
+    from gaft.evaluation.runs import RunDirectoryError
 
     try:
         result = build_report(

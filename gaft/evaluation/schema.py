@@ -1,8 +1,19 @@
 """The run directory: what ``gaft test``, ``gaft loso`` and ``gaft supervised`` write and ``gaft report`` reads.
 
 ``RUN/results.csv`` holds one row per (repetition, direction) with :data:`RESULT_COLUMNS`;
-``RUN/summary.json`` the means, SDs, counts and references of the run.
+``RUN/summary.json`` the means, SDs, counts and references of the run. :func:`read_results` is the one
+reader of ``results.csv``, for the protocol (resuming) and the report alike.
 """
+
+from __future__ import annotations
+
+import csv
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
 
 RESULTS_FILE = "results.csv"
 SUMMARY_FILE = "summary.json"
@@ -24,3 +35,58 @@ RESULT_COLUMNS = (
     "predicted_positive_rate",
     "zero_recall",
 )
+TEXT_COLUMNS = ("heldout_scenario", "split_id")
+INT_COLUMNS = ("repetition", "direction", "tp", "fp", "fn", "tn", "zero_recall")
+# spellings of a missing number that files written by hand or by other tools use
+MISSING_NUMBERS = ("", "nan", "na", "none", "null")
+
+
+class ResultsFileError(ValueError):
+    """A results.csv lacks a column, or one of its cells does not hold the type its column needs."""
+
+
+def _cell(text: str | None, column: str, file: Path, line: int) -> Any:
+    if text is None:
+        raise ResultsFileError(f"{file}, line {line}: the row ends before column {column!r}")
+    if column in TEXT_COLUMNS:
+        return text
+    if column in INT_COLUMNS:
+        try:
+            return int(text)
+        except ValueError:
+            raise ResultsFileError(
+                f"{file}, line {line}, column {column!r}: expected an integer, got {text!r}"
+            ) from None
+    stripped = text.strip()
+    if stripped.lower() in MISSING_NUMBERS:
+        return math.nan
+    try:
+        return float(stripped)
+    except ValueError:
+        raise ResultsFileError(f"{file}, line {line}, column {column!r}: expected a number, got {stripped!r}") from None
+
+
+def read_results(path: str | Path) -> list[dict[str, Any]]:
+    """Rows of the ``results.csv`` at ``path``, typed, in file order.
+
+    ``repetition``, ``direction``, the confusion counts and ``zero_recall`` are ints; ``heldout_scenario``
+    and ``split_id`` are kept as written; every other column is a float, NaN where the cell is empty or
+    spells a missing number. A header-only file gives no rows. Raises :class:`ResultsFileError` naming the
+    file, the line and the column.
+    """
+    file = Path(path)
+    with file.open(newline="") as handle:
+        reader = csv.DictReader(handle)
+        missing = [c for c in RESULT_COLUMNS if c not in (reader.fieldnames or [])]
+        if missing:
+            raise ResultsFileError(f"{file}, line 1: missing column(s) {', '.join(missing)}")
+        return [{c: _cell(raw[c], c, file, i + 2) for c in RESULT_COLUMNS} for i, raw in enumerate(reader)]
+
+
+def results_columns(rows: Sequence[Mapping[str, Any]]) -> dict[str, np.ndarray]:
+    """Rows of :func:`read_results` as columns: column name → [n] array (int64, float64 or str by column)."""
+    columns: dict[str, np.ndarray] = {}
+    for c in RESULT_COLUMNS:
+        dtype = str if c in TEXT_COLUMNS else np.int64 if c in INT_COLUMNS else np.float64
+        columns[c] = np.array([row[c] for row in rows], dtype=dtype)
+    return columns

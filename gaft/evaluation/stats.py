@@ -1,9 +1,7 @@
-"""Statistics over run directories (SPEC §11): run and method summaries, paired ΔF2, hierarchical bootstrap.
+"""Statistics of evaluations (SPEC §11): run and method summaries, paired ΔF2, hierarchical bootstrap.
 
-A run directory holds ``results.csv`` (one row per repetition × direction) and ``summary.json``. They
-are loaded into one tidy table, :class:`Evaluations`, with one row per evaluation. Every row belongs
-to an *entry*: a method, or a method under one ablation setting (``gaft_qkv[beta_kl=0.001]``), and to
-a run (a Stage-1 seed index; :data:`NO_RUN` for methods without runs such as the frozen backbone).
+Pure functions of an :class:`~gaft.evaluation.evaluations.Evaluations` table (or of plain arrays);
+reading run directories is :mod:`gaft.evaluation.runs`' job.
 
 Aggregation follows the paper: a repetition's score is the mean over its directions; a run is
 summarised by the mean and SD over its repetitions; a method by the mean and SD of its run means and
@@ -13,252 +11,17 @@ by the within-run SD averaged over runs. Paired differences match evaluations on
 
 from __future__ import annotations
 
-import csv
-import json
-import math
-from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
-from pathlib import Path
+import dataclasses
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from gaft.evaluation.schema import RESULT_COLUMNS, RESULTS_FILE, SUMMARY_FILE
-
-NO_RUN = -1  # run index of methods evaluated without Stage-1 runs (summary "run": null)
-TEXT_COLUMNS = ("direction", "heldout_scenario", "split_id")
-METRIC_COLUMNS = tuple(c for c in RESULT_COLUMNS if c not in TEXT_COLUMNS and c != "repetition")
-SUMMARY_KEYS = ("method", "run", "adapter_params", "protocol", "references")
-# names other commands default to (gaft test names a run gaft_<adapter registry name>)
-METHOD_ALIASES = {"frozen": "frozen_rollout", "gaft_lora_qkv": "gaft_qkv", "gaft_lora_qkv_mlp": "gaft_qkv_mlp"}
-POOLING_CONTROLS = ("frozen_cls", "frozen_mean")
-
-
-class RunDirectoryError(ValueError):
-    """A run directory is missing a file, a column or a key, or holds a malformed value."""
+from gaft.evaluation.evaluations import NO_RUN, Evaluations
 
 
 class PairingError(ValueError):
     """Two methods' evaluations cannot be paired on (run, repetition, direction)."""
-
-
-# loading ------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class RunInfo:
-    """One run directory: where it is, what its summary says, and which entry and run it is."""
-
-    path: Path
-    summary: dict[str, Any]
-    method: str  # canonical method name (aliases resolved)
-    run: int  # NO_RUN for methods without runs
-    group: str | None  # ablation family of Table 3 ("beta_kl", "rank", "prior", "pooling")
-    setting: str | None  # its value ("0.05")
-    table: str  # "table1" or "table3"
-
-    @property
-    def label(self) -> str:
-        """The entry this run belongs to: its method, or method[group=setting] for an ablation."""
-        return entry_label(self.method, self.group, self.setting)
-
-
-def entry_label(method: str, group: str | None, setting: str | None) -> str:
-    """Name of an entry: the method, qualified by its ablation setting when it has one."""
-    return method if group is None else f"{method}[{group}={setting}]"
-
-
-def canonical_method(name: str) -> str:
-    """Resolve method aliases (``frozen`` is ``frozen_rollout``)."""
-    return METHOD_ALIASES.get(name, name)
-
-
-def find_run_dirs(paths: Iterable[str | Path]) -> list[Path]:
-    """Every directory at or below ``paths`` that holds both a summary.json and a results.csv, sorted."""
-    found: set[Path] = set()
-    for raw in paths:
-        path = Path(raw)
-        if not path.is_dir():
-            raise RunDirectoryError(f"{path}: not a directory (expected a run directory or a folder of them)")
-        candidates = [path, *(p.parent for p in path.rglob(SUMMARY_FILE))]
-        found.update(p.resolve() for p in candidates if (p / SUMMARY_FILE).is_file() and (p / RESULTS_FILE).is_file())
-    if not found:
-        listed = ", ".join(str(p) for p in paths)
-        raise RunDirectoryError(f"no run directory (with {SUMMARY_FILE} and {RESULTS_FILE}) found in: {listed}")
-    return sorted(found)
-
-
-def read_summary(path: Path) -> RunInfo:
-    """Read and check ``path/summary.json``."""
-    file = Path(path) / SUMMARY_FILE
-    try:
-        summary = json.loads(file.read_text())
-    except json.JSONDecodeError as err:
-        raise RunDirectoryError(f"{file}: not valid JSON (line {err.lineno}: {err.msg})") from err
-    if not isinstance(summary, dict):
-        raise RunDirectoryError(f"{file}: expected a JSON object at the top level")
-    missing = [k for k in SUMMARY_KEYS if k not in summary]
-    if missing:
-        raise RunDirectoryError(f"{file}: missing key(s) {', '.join(missing)} (expected {', '.join(SUMMARY_KEYS)})")
-    if not isinstance(summary["method"], str) or not summary["method"]:
-        raise RunDirectoryError(f"{file}: key 'method' must be a non-empty string, got {summary['method']!r}")
-    run = summary["run"]
-    if run is not None and (isinstance(run, bool) or not isinstance(run, int) or run < 0):
-        raise RunDirectoryError(f"{file}: key 'run' must be a non-negative integer or null, got {run!r}")
-    references = summary["references"]
-    if not isinstance(references, dict) or "prevalence" not in references:
-        raise RunDirectoryError(f"{file}: key 'references' must be an object with 'prevalence'")
-    group, setting = summary.get("group"), summary.get("setting")
-    if (group is None) != (setting is None):
-        raise RunDirectoryError(f"{file}: keys 'group' and 'setting' go together (got {group!r}, {setting!r})")
-    method = canonical_method(summary["method"])
-    # frozen CLS and mean pooling are controls of Table 3; frozen rollout is Table 1's frozen row
-    default_table = "table3" if group is not None or method in POOLING_CONTROLS else "table1"
-    table = summary.get("table") or default_table
-    if table not in ("table1", "table3"):
-        raise RunDirectoryError(f"{file}: key 'table' must be 'table1' or 'table3', got {table!r}")
-    return RunInfo(
-        path=Path(path),
-        summary=summary,
-        method=method,
-        run=NO_RUN if run is None else int(run),
-        group=None if group is None else str(group),
-        setting=None if setting is None else str(setting),
-        table=table,
-    )
-
-
-def _parse_float(text: str, file: Path, line: int, column: str) -> float:
-    text = text.strip()
-    if text == "" or text.lower() in ("nan", "na", "none", "null"):
-        return math.nan
-    try:
-        return float(text)
-    except ValueError:
-        raise RunDirectoryError(f"{file}, line {line}, column {column!r}: expected a number, got {text!r}") from None
-
-
-def read_results(path: Path) -> dict[str, np.ndarray]:
-    """Read and check ``path/results.csv``: column name → array of one value per row."""
-    file = Path(path) / RESULTS_FILE
-    with file.open(newline="") as handle:
-        reader = csv.DictReader(handle)
-        header = reader.fieldnames or []
-        missing = [c for c in RESULT_COLUMNS if c not in header]
-        if missing:
-            raise RunDirectoryError(f"{file}, line 1: missing column(s) {', '.join(missing)}")
-        rows = list(reader)
-    if not rows:
-        raise RunDirectoryError(f"{file}: no evaluations (only a header)")
-    columns: dict[str, np.ndarray] = {}
-    for name in TEXT_COLUMNS:
-        columns[name] = np.array([row[name].strip() for row in rows], dtype=str)
-    for name in ("repetition", *METRIC_COLUMNS):
-        columns[name] = np.array([_parse_float(row[name] or "", file, i + 2, name) for i, row in enumerate(rows)])
-    repetition = columns["repetition"]
-    bad = ~np.isfinite(repetition) | (repetition < 0) | (repetition != np.round(repetition))
-    if bad.any():
-        line = int(np.flatnonzero(bad)[0]) + 2
-        raise RunDirectoryError(f"{file}, line {line}, column 'repetition': expected a non-negative integer")
-    columns["repetition"] = repetition.astype(np.int64)
-    keys = np.char.add(np.char.add(columns["repetition"].astype(str), "\x00"), columns["direction"])
-    _, first, counts = np.unique(keys, return_index=True, return_counts=True)
-    if (counts > 1).any():
-        dup = int(first[np.flatnonzero(counts > 1)[0]])
-        raise RunDirectoryError(
-            f"{file}, line {dup + 2}: repetition {columns['repetition'][dup]}, direction "
-            f"{columns['direction'][dup]!r} appears more than once"
-        )
-    if not np.isfinite(columns["f2"]).all():
-        line = int(np.flatnonzero(~np.isfinite(columns["f2"]))[0]) + 2
-        raise RunDirectoryError(f"{file}, line {line}, column 'f2': expected a finite number")
-    return columns
-
-
-@dataclass(frozen=True)
-class Evaluations:
-    """Tidy table of evaluations: one row per (run directory, repetition, direction).
-
-    Every array has one entry per row; ``runs[source[i]]`` is the run directory of row ``i``.
-    """
-
-    label: np.ndarray  # [n] str, entry (method or method[group=setting])
-    run: np.ndarray  # [n] int64, NO_RUN for methods without runs
-    repetition: np.ndarray  # [n] int64
-    direction: np.ndarray  # [n] str
-    heldout_scenario: np.ndarray  # [n] str
-    split_id: np.ndarray  # [n] str
-    metrics: dict[str, np.ndarray]  # name → [n] float64
-    source: np.ndarray  # [n] int64 index into runs
-    runs: tuple[RunInfo, ...] = field(default=())
-
-    def __len__(self) -> int:
-        return int(self.label.shape[0])
-
-    def labels(self) -> list[str]:
-        """Entries in order of first appearance."""
-        _, first = np.unique(self.label, return_index=True)
-        return [str(self.label[i]) for i in np.sort(first)]
-
-    def select(self, mask: np.ndarray) -> Evaluations:
-        """The rows where ``mask`` is true (the run list is kept whole)."""
-        return Evaluations(
-            label=self.label[mask],
-            run=self.run[mask],
-            repetition=self.repetition[mask],
-            direction=self.direction[mask],
-            heldout_scenario=self.heldout_scenario[mask],
-            split_id=self.split_id[mask],
-            metrics={k: v[mask] for k, v in self.metrics.items()},
-            source=self.source[mask],
-            runs=self.runs,
-        )
-
-    def of(self, label: str) -> Evaluations:
-        """The rows of one entry; a clear error listing known entries when there are none."""
-        mask = self.label == label
-        if not mask.any():
-            raise KeyError(f"no evaluations of {label!r}; known: {', '.join(self.labels())}")
-        return self.select(mask)
-
-    def infos(self, label: str) -> list[RunInfo]:
-        """Run directories of one entry, ordered by run index."""
-        return sorted((r for r in self.runs if r.label == label), key=lambda r: r.run)
-
-
-def load_runs(paths: Iterable[str | Path]) -> Evaluations:
-    """Find every run directory at or below ``paths`` and load them into one :class:`Evaluations`."""
-    infos = [read_summary(p) for p in find_run_dirs(paths)]
-    seen: dict[tuple[str, int], Path] = {}
-    for info in infos:
-        key = (info.label, info.run)
-        if key in seen:
-            run = "null" if info.run == NO_RUN else info.run
-            raise RunDirectoryError(f"{seen[key]} and {info.path} are both {info.label!r}, run {run}")
-        seen[key] = info.path
-    by_label: dict[str, set[bool]] = {}
-    for info in infos:
-        by_label.setdefault(info.label, set()).add(info.run == NO_RUN)
-    mixed = [label for label, kinds in by_label.items() if len(kinds) > 1]
-    if mixed:
-        raise RunDirectoryError(f"{mixed[0]!r} has run directories both with and without a run index")
-    tables = [read_results(info.path) for info in infos]
-    sizes = [len(t["f2"]) for t in tables]
-
-    def cat(name: str) -> np.ndarray:
-        return np.concatenate([t[name] for t in tables])
-
-    return Evaluations(
-        label=np.repeat(np.array([i.label for i in infos], dtype=str), sizes),
-        run=np.repeat(np.array([i.run for i in infos], dtype=np.int64), sizes),
-        repetition=cat("repetition"),
-        direction=cat("direction"),
-        heldout_scenario=cat("heldout_scenario"),
-        split_id=cat("split_id"),
-        metrics={name: cat(name) for name in METRIC_COLUMNS},
-        source=np.repeat(np.arange(len(infos), dtype=np.int64), sizes),
-        runs=tuple(infos),
-    )
 
 
 # grouped reductions -------------------------------------------------------------------------------
@@ -279,14 +42,34 @@ def _group_nanmean(values: np.ndarray, groups: np.ndarray, n_groups: int) -> np.
         return np.where(count > 0, total / np.maximum(count, 1), np.nan)
 
 
-def _group_nanstd(values: np.ndarray, groups: np.ndarray, n_groups: int, ddof: int) -> np.ndarray:
+def group_mean_sd(
+    values: np.ndarray, groups: np.ndarray, n_groups: int, ddof: int = 1
+) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and SD (``ddof``) of the finite ``values`` [n] of each group; ``groups`` [n] in ``0 .. n_groups-1``.
+
+    Returns ([n_groups] means, [n_groups] SDs): NaN for a group without finite values, and its SD NaN
+    with fewer than ``ddof + 1`` of them.
+    """
     finite = np.isfinite(values)
     mean = _group_nanmean(values, groups, n_groups)
     squares = np.where(finite, (values - mean[groups]) ** 2, 0.0)
     total = np.bincount(groups, weights=squares, minlength=n_groups)
     count = np.bincount(groups, weights=finite.astype(float), minlength=n_groups)
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(count > ddof, np.sqrt(total / np.maximum(count - ddof, 1)), np.nan)
+        return mean, np.where(count > ddof, np.sqrt(total / np.maximum(count - ddof, 1)), np.nan)
+
+
+def repetition_mean_sd(values: np.ndarray, repetition: np.ndarray, ddof: int = 1) -> tuple[float, float]:
+    """Mean and SD (``ddof``) over repetitions of one run's repetition scores.
+
+    ``values`` [n] holds one number per evaluation (e.g. the F2 of each direction) and ``repetition`` [n]
+    its repetition; a repetition's score is the mean of its finite values. The SD is NaN with fewer than
+    ``ddof + 1`` repetitions. This is the reduction :func:`run_stats` applies to every run at once.
+    """
+    first, groups = _factorize(np.asarray(repetition))
+    scores = _group_nanmean(np.asarray(values, dtype=np.float64), groups, first.size)  # [reps]
+    mean, sd = group_mean_sd(scores, np.zeros(first.size, dtype=np.int64), 1, ddof)
+    return float(mean[0]), float(sd[0])
 
 
 @dataclass(frozen=True)
@@ -365,11 +148,12 @@ def run_stats(scores: RepetitionScores, ddof: int = 1) -> RunStats:
     """Mean and SD (``ddof``) over the repetitions of each (entry, run)."""
     first, groups = _factorize(scores.label, scores.run)
     n = first.size
+    mean, sd = group_mean_sd(scores.score, groups, n, ddof)
     return RunStats(
         label=scores.label[first],
         run=scores.run[first],
-        mean=_group_nanmean(scores.score, groups, n),
-        sd=_group_nanstd(scores.score, groups, n, ddof),
+        mean=mean,
+        sd=sd,
         n_repetitions=np.bincount(groups, minlength=n).astype(np.int64),
     )
 
@@ -380,18 +164,19 @@ def method_stats(runs: RunStats, ddof: int = 1) -> MethodStats:
     n = first.size
     min_reps = np.full(n, np.iinfo(np.int64).max)
     np.minimum.at(min_reps, groups, runs.n_repetitions)
+    mean, sd_between = group_mean_sd(runs.mean, groups, n, ddof)
     return MethodStats(
         label=runs.label[first],
-        mean=_group_nanmean(runs.mean, groups, n),
-        sd_between=_group_nanstd(runs.mean, groups, n, ddof),
+        mean=mean,
+        sd_between=sd_between,
         sd_within=_group_nanmean(runs.sd, groups, n),
         n_runs=np.bincount(groups, minlength=n).astype(np.int64),
         n_repetitions=min_reps,
     )
 
 
-def summarise(evaluations: Evaluations, metric: str = "f2", ddof: int = 1) -> tuple[RunStats, MethodStats]:
-    """Run and method statistics of one metric."""
+def run_and_method_stats(evaluations: Evaluations, metric: str = "f2", ddof: int = 1) -> tuple[RunStats, MethodStats]:
+    """Run and method statistics of one metric: :func:`run_stats` and :func:`method_stats` of its repetition scores."""
     runs = run_stats(repetition_scores(evaluations, metric), ddof)
     return runs, method_stats(runs, ddof)
 
@@ -485,18 +270,7 @@ def paired_differences(evaluations: Evaluations, a: str, b: str, metric: str = "
 def _broadcast_runs(ev: Evaluations, runs: np.ndarray) -> Evaluations:
     """Repeat a runless entry's rows once per run of its partner, with those run indices."""
     rows = np.tile(np.arange(len(ev)), runs.size)  # [runs * n]
-    out = ev.select(rows)
-    return Evaluations(
-        label=out.label,
-        run=np.repeat(runs, len(ev)).astype(np.int64),
-        repetition=out.repetition,
-        direction=out.direction,
-        heldout_scenario=out.heldout_scenario,
-        split_id=out.split_id,
-        metrics=out.metrics,
-        source=out.source,
-        runs=out.runs,
-    )
+    return dataclasses.replace(ev.select(rows), run=np.repeat(runs, len(ev)).astype(np.int64))
 
 
 # hierarchical bootstrap ---------------------------------------------------------------------------
@@ -602,18 +376,14 @@ def hierarchical_bootstrap(
 
 
 def compare(
-    evaluations: Evaluations, a: str, b: str, metric: str = "f2", draws: int = 10_000, seed: int = 0
+    evaluations: Evaluations,
+    a: str,
+    b: str,
+    metric: str = "f2",
+    draws: int = 10_000,
+    seed: int = 0,
+    level: float = 0.95,
 ) -> BootstrapResult:
     """Paired difference of ``a`` vs ``b`` with its hierarchical-bootstrap interval."""
     paired = paired_differences(evaluations, a, b, metric)
-    return hierarchical_bootstrap(paired.delta, paired.run, draws=draws, seed=seed)
-
-
-def references(infos: Sequence[RunInfo]) -> dict[str, float]:
-    """The trivial references of a set of runs (mean over runs; they agree when the data do)."""
-    keys = ("prevalence", "stratified_random_f2", "always_hazard_f2")
-    out = {}
-    for key in keys:
-        found = [float(i.summary["references"][key]) for i in infos if key in i.summary["references"]]
-        out[key] = float(np.mean(found)) if found else math.nan
-    return out
+    return hierarchical_bootstrap(paired.delta, paired.run, draws=draws, seed=seed, level=level)

@@ -1,0 +1,367 @@
+"""Rows of the paper's Tables 1-3 and of paired ΔF2, and their Markdown (SPEC §11).
+
+Every table is a list of row dicts (the CSV's columns, :data:`TABLE1_COLUMNS` and so on) with the paper's
+figures beside ours where the method names match; ``*_markdown`` renders the rows for report.md.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from gaft.evaluation import paper
+from gaft.evaluation.evaluations import Evaluations, RunInfo
+from gaft.evaluation.report.cells import format_params, interval, markdown_table, num, pm
+from gaft.evaluation.stats import MethodStats, PairingError, compare, run_and_method_stats
+
+CI_LEVEL = 0.95
+
+
+# entries ------------------------------------------------------------------------------------------
+
+
+def _order_key(method: str) -> tuple[int, str]:
+    order = paper.METHOD_ORDER
+    return (order.index(method), method) if method in order else (len(order), method)
+
+
+def _setting_order(setting: str | None) -> tuple[int, float, str]:
+    pooling = {"cls": 0, "mean": 1, "rollout": 2}
+    key = paper.setting_key(setting) or ""
+    if key in pooling:
+        return (0, float(pooling[key]), key)
+    try:
+        return (1, float(key), key)
+    except ValueError:
+        return (2, 0.0, key)
+
+
+def table1_labels(evaluations: Evaluations) -> list[str]:
+    """The entries of Table 1 (methods outside ablations and pooling controls), in the paper's order."""
+    entries = evaluations.entries()
+    return sorted((lab for lab, v in entries.items() if v[0].table == "table1" and v[0].group is None), key=_order_key)
+
+
+def _adapter_params(infos: Sequence[RunInfo], notes: list[str]) -> int | None:
+    counts = sorted({int(i.summary["adapter_params"]) for i in infos if i.summary.get("adapter_params") is not None})
+    if len(counts) > 1:
+        notes.append(f"{infos[0].label}: run directories disagree on adapter_params ({counts}); the smallest is shown")
+    return counts[0] if counts else None
+
+
+# tables -------------------------------------------------------------------------------------------
+
+TABLE1_COLUMNS = (
+    "kind", "method", "name", "adapter_params", "f2_mean", "f2_sd", "sd_over", "recall_mean", "recall_sd",
+    "precision_mean", "precision_sd", "within_run_sd", "n_runs", "n_repetitions", "paper_adapter_params",
+    "paper_f2", "paper_recall", "paper_precision", "paper_within_run_sd",
+)  # fmt: skip
+TABLE2_COLUMNS = (
+    "kind", "method", "name", "inner_cv_f2", "inner_cv_f2_sd", "outer_train_f2", "outer_train_f2_sd", "loso_f2",
+    "loso_f2_sd", "predicted_positive_pct", "zero_recall_pct", "n_runs", "paper_inner_cv_f2",
+    "paper_outer_train_f2", "paper_loso_f2",
+)  # fmt: skip
+TABLE3_COLUMNS = (
+    "kind", "group", "factor", "setting", "method", "label", "f2_mean", "f2_sd", "sd_over", "n_runs",
+    "n_repetitions", "paper_f2", "paper_f2_sd",
+)  # fmt: skip
+PAIRED_COLUMNS = (
+    "a", "b", "name_b", "delta_f2", "low", "high", "level", "n_runs", "n_pairs", "draws", "seed",
+    "paper_delta_f2", "paper_low", "paper_high", "status",
+)  # fmt: skip
+
+
+def _stats_by_metric(evaluations: Evaluations, metrics: Sequence[str]) -> dict[str, MethodStats]:
+    return {m: run_and_method_stats(evaluations, m)[1] for m in metrics}
+
+
+def _reference_rows(refs: dict[str, float]) -> list[dict[str, Any]]:
+    pi = refs["prevalence"]
+    return [
+        {
+            "kind": "reference",
+            "method": "stratified_random",
+            "name": "Stratified random (π)",
+            "f2": refs["stratified_random_f2"],
+            "recall": pi,
+            "precision": pi,
+            "ppr": pi,
+        },
+        {
+            "kind": "reference",
+            "method": "always_hazard",
+            "name": "Always hazard (5π/(4π+1))",
+            "f2": refs["always_hazard_f2"],
+            "recall": 1.0,
+            "precision": pi,
+            "ppr": 1.0,
+        },
+    ]
+
+
+def table1(evaluations: Evaluations, labels: Sequence[str], refs: dict[str, float], notes: list[str]) -> list[dict]:
+    """Rows of Table 1: trivial references, then each method's F2, recall, precision (mean ± SD of run means)."""
+    stats = _stats_by_metric(evaluations, ("f2", "recall", "precision"))
+    infos = evaluations.entries()
+    rows: list[dict[str, Any]] = []
+    for ref in _reference_rows(refs):
+        known = paper.TABLE1.get(ref["method"])
+        rows.append(
+            {
+                "kind": "reference",
+                "method": ref["method"],
+                "name": ref["name"],
+                "f2_mean": ref["f2"],
+                "recall_mean": ref["recall"],
+                "precision_mean": ref["precision"],
+                "paper_adapter_params": known.adapter_params if known else None,
+                "paper_f2": known.f2 if known else None,
+                "paper_recall": known.recall if known else None,
+                "paper_precision": known.precision if known else None,
+            }
+        )
+    for label in labels:
+        f2, rec, prec = (stats[m].row(label) for m in ("f2", "recall", "precision"))
+        known = paper.TABLE1.get(label)
+        rows.append(
+            {
+                "kind": "method",
+                "method": label,
+                "name": paper.display_name(label),
+                "adapter_params": _adapter_params(infos[label], notes),
+                "f2_mean": f2["mean"],
+                "f2_sd": f2["sd"],
+                "sd_over": f2["sd_over"],
+                "recall_mean": rec["mean"],
+                "recall_sd": rec["sd"],
+                "precision_mean": prec["mean"],
+                "precision_sd": prec["sd"],
+                "within_run_sd": f2["sd_within"],
+                "n_runs": f2["n_runs"],
+                "n_repetitions": f2["n_repetitions"],
+                "paper_adapter_params": known.adapter_params if known else None,
+                "paper_f2": known.f2 if known else None,
+                "paper_recall": known.recall if known else None,
+                "paper_precision": known.precision if known else None,
+                "paper_within_run_sd": paper.WITHIN_RUN_SD.get(label),
+            }
+        )
+    return rows
+
+
+def table1_markdown(rows: Sequence[dict]) -> str:
+    header = (
+        "Method",
+        "Adapter params",
+        "F2",
+        "Recall",
+        "Precision",
+        "Within-run SD",
+        "Runs × reps",
+        "Paper params",
+        "Paper F2",
+        "Paper recall",
+        "Paper precision",
+    )
+    body = []
+    for r in rows:
+        runs = "—" if r["kind"] == "reference" else f"{r['n_runs']} × {r['n_repetitions']}"
+        params = "—" if r["kind"] == "reference" else format_params(r.get("adapter_params"))
+        body.append((
+            r["name"], params, pm(r["f2_mean"], r.get("f2_sd")), pm(r["recall_mean"], r.get("recall_sd"), 3),
+            pm(r["precision_mean"], r.get("precision_sd"), 3), num(r.get("within_run_sd")), runs,
+            r.get("paper_adapter_params") or "—", num(r.get("paper_f2")), num(r.get("paper_recall"), 3),
+            num(r.get("paper_precision"), 3),
+        ))  # fmt: skip
+    return markdown_table(header, body)
+
+
+def table2(evaluations: Evaluations, labels: Sequence[str], refs: dict[str, float]) -> list[dict]:
+    """Rows of Table 2: within-scenario fit (inner-CV, outer-train F2) vs LOSO transfer, per method."""
+    metrics = ("inner_cv_f2", "outer_train_f2", "f2", "predicted_positive_rate", "zero_recall")
+    stats = _stats_by_metric(evaluations, metrics)
+    rows: list[dict[str, Any]] = []
+    for ref in _reference_rows(refs):
+        rows.append(
+            {
+                "kind": "reference",
+                "method": ref["method"],
+                "name": ref["name"],
+                "loso_f2": ref["f2"],
+                "predicted_positive_pct": 100.0 * ref["ppr"],
+                "zero_recall_pct": 0.0 if ref["method"] == "always_hazard" else None,
+                "paper_loso_f2": paper.TABLE1["stratified_random"].f2 if ref["method"] == "stratified_random" else None,
+            }
+        )
+    for label in labels:
+        s = {m: stats[m].row(label) for m in metrics}
+        known = paper.TABLE2.get(label)
+        rows.append(
+            {
+                "kind": "method",
+                "method": label,
+                "name": paper.display_name(label),
+                "inner_cv_f2": s["inner_cv_f2"]["mean"],
+                "inner_cv_f2_sd": s["inner_cv_f2"]["sd"],
+                "outer_train_f2": s["outer_train_f2"]["mean"],
+                "outer_train_f2_sd": s["outer_train_f2"]["sd"],
+                "loso_f2": s["f2"]["mean"],
+                "loso_f2_sd": s["f2"]["sd"],
+                "predicted_positive_pct": 100.0 * s["predicted_positive_rate"]["mean"],
+                "zero_recall_pct": 100.0 * s["zero_recall"]["mean"],
+                "n_runs": s["f2"]["n_runs"],
+                "paper_inner_cv_f2": known.inner_cv_f2 if known else None,
+                "paper_outer_train_f2": known.outer_train_f2 if known else None,
+                "paper_loso_f2": known.loso_f2 if known else getattr(paper.TABLE1.get(label), "f2", None),
+            }
+        )
+    return rows
+
+
+def table2_markdown(rows: Sequence[dict]) -> str:
+    header = (
+        "Method",
+        "Inner-CV F2",
+        "Outer-train F2",
+        "LOSO F2",
+        "Predicted positive %",
+        "Zero-recall fold %",
+        "Paper inner-CV F2",
+        "Paper outer-train F2",
+        "Paper LOSO F2",
+    )
+    body = [
+        (
+            r["name"],
+            num(r.get("inner_cv_f2"), 3),
+            num(r.get("outer_train_f2"), 3),
+            num(r.get("loso_f2")),
+            num(r.get("predicted_positive_pct"), 2),
+            num(r.get("zero_recall_pct"), 1),
+            num(r.get("paper_inner_cv_f2"), 3),
+            num(r.get("paper_outer_train_f2"), 3),
+            num(r.get("paper_loso_f2")),
+        )
+        for r in rows
+    ]
+    return markdown_table(header, body)
+
+
+def _table3_entries(evaluations: Evaluations) -> list[tuple[str, str, str, str]]:
+    """(group, setting, method, label) of every Table 3 row: frozen pooling controls and ablations."""
+    entries = []
+    for label, infos in evaluations.entries().items():
+        info = infos[0]
+        if info.group is not None:
+            entries.append((info.group, info.setting, info.method, label))
+        elif info.method.startswith("frozen_"):
+            pooling = info.summary.get("pooling") or info.method.removeprefix("frozen_")
+            entries.append(("pooling", str(pooling), info.method, label))
+    groups = list(paper.GROUP_NAMES)
+
+    def key(entry: tuple[str, str, str, str]) -> tuple:
+        group, setting, method, _ = entry
+        rank = groups.index(group) if group in groups else len(groups)
+        return (rank, group, _setting_order(setting), _order_key(method))
+
+    return sorted(entries, key=key)
+
+
+def table3(evaluations: Evaluations, refs: dict[str, float]) -> list[dict]:
+    """Rows of Table 3: frozen pooling control and the ablations (from summaries' group/setting)."""
+    stats = run_and_method_stats(evaluations, "f2")[1]
+    rows: list[dict[str, Any]] = []
+    for group, setting, method, label in _table3_entries(evaluations):
+        s = stats.row(label)
+        known = paper.table3_value(method, group, setting)
+        rows.append(
+            {
+                "kind": "entry",
+                "group": group,
+                "factor": paper.GROUP_NAMES.get(group, group),
+                "setting": setting,
+                "method": method,
+                "label": label,
+                "f2_mean": s["mean"],
+                "f2_sd": s["sd"],
+                "sd_over": s["sd_over"],
+                "n_runs": s["n_runs"],
+                "n_repetitions": s["n_repetitions"],
+                "paper_f2": known[0] if known else None,
+                "paper_f2_sd": known[1] if known else None,
+            }
+        )
+    for ref in _reference_rows(refs):
+        rows.append({"kind": "reference", "factor": ref["name"], "method": ref["method"], "f2_mean": ref["f2"]})
+    return rows
+
+
+def table3_markdown(rows: Sequence[dict]) -> str:
+    header = ("Factor", "Setting", "Method", "F2", "SD over", "Runs × reps", "Paper F2")
+    body = []
+    for r in rows:
+        if r["kind"] == "reference":
+            body.append((r["factor"], "—", "—", num(r["f2_mean"]), "—", "—", "—"))
+            continue
+        body.append((
+            r["factor"], str(r["setting"]), paper.display_name(r["method"]), pm(r["f2_mean"], r["f2_sd"]),
+            r["sd_over"], f"{r['n_runs']} × {r['n_repetitions']}", pm(r.get("paper_f2"), r.get("paper_f2_sd")),
+        ))  # fmt: skip
+    return markdown_table(header, body)
+
+
+def paired_table(
+    evaluations: Evaluations,
+    reference: str,
+    labels: Sequence[str],
+    draws: int,
+    seed: int,
+    notes: list[str],
+    progress: Callable[[], None] | None = None,
+) -> list[dict]:
+    """Paired ΔF2 of ``reference`` vs every other entry of ``labels``, with hierarchical-bootstrap intervals."""
+    rows: list[dict[str, Any]] = []
+    for other in labels:
+        if other == reference:
+            continue
+        known = paper.PAIRED_DELTA_F2.get((reference, other))
+        row: dict[str, Any] = {
+            "a": reference,
+            "b": other,
+            "name_b": paper.display_name(other),
+            "level": CI_LEVEL,
+            "draws": draws,
+            "seed": seed,
+            "paper_delta_f2": known[0] if known else None,
+            "paper_low": known[1] if known else None,
+            "paper_high": known[2] if known else None,
+        }
+        try:
+            result = compare(evaluations, reference, other, "f2", draws=draws, seed=seed, level=CI_LEVEL)
+        except PairingError as err:
+            notes.append(f"paired ΔF2 {reference} vs {other} not computed: {err}")
+            row["status"] = f"not paired: {err}"
+            rows.append(row)
+            continue
+        row.update(
+            delta_f2=result.estimate,
+            low=result.low,
+            high=result.high,
+            n_runs=result.n_runs,
+            n_pairs=result.n_values,
+            status="ok",
+        )
+        rows.append(row)
+        if progress is not None:
+            progress()
+    return rows
+
+
+def paired_markdown(rows: Sequence[dict], reference: str) -> str:
+    header = (f"{paper.display_name(reference)} vs", "ΔF2 [95% CI]", "Runs", "Paired evaluations", "Paper ΔF2 [95% CI]")
+    body = []
+    for r in rows:
+        ours = interval(r.get("delta_f2"), r.get("low"), r.get("high")) if r["status"] == "ok" else "not paired"
+        paper_text = interval(r.get("paper_delta_f2"), r.get("paper_low"), r.get("paper_high"))
+        body.append((r["name_b"], ours, str(r.get("n_runs", "—")), str(r.get("n_pairs", "—")), paper_text))
+    return markdown_table(header, body)

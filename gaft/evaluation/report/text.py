@@ -1,0 +1,120 @@
+"""The text of report.md (SPEC §11): how the numbers were made, the tables, Figure 2, notes, run directories."""
+
+from __future__ import annotations
+
+import json
+
+from gaft.evaluation import paper
+from gaft.evaluation.evaluations import NO_RUN, Evaluations
+from gaft.evaluation.report.cells import markdown_table
+from gaft.evaluation.report.tables import CI_LEVEL
+from gaft.evaluation.runs import references
+from gaft.evaluation.stats import run_and_method_stats
+
+
+def collect_notes(evaluations: Evaluations) -> list[str]:
+    """Notes of the summaries, each once, with the entries that carry it and in how many run directories."""
+    holders: dict[str, list[str]] = {}
+    for info in evaluations.runs:
+        for note in info.summary.get("notes") or []:
+            holders.setdefault(str(note), []).append(info.label)
+    out = []
+    for note, labels in holders.items():
+        where = "; ".join(sorted(set(labels)))
+        out.append(f"{note} ({where}: {len(labels)} run director{'y' if len(labels) == 1 else 'ies'})")
+    return out
+
+
+def protocol_text(evaluations: Evaluations, notes: list[str]) -> str:
+    """One line of the protocol settings; a note in ``notes`` where run directories used different ones."""
+    protocols = {json.dumps(i.summary["protocol"], sort_keys=True) for i in evaluations.runs}
+    if len(protocols) > 1:
+        notes.append(f"run directories use {len(protocols)} different protocols; pairing needs identical splits")
+    proto = evaluations.runs[0].summary["protocol"]
+    parts = [f"{k} {proto[k]}" for k in ("seed", "repetitions", "folds", "beta", "normal_split_by") if k in proto]
+    if "scenarios" in proto:
+        parts.append("scenarios " + ", ".join(map(str, proto["scenarios"])))
+    return "; ".join(parts)
+
+
+def checked_references(evaluations: Evaluations, notes: list[str]) -> dict[str, float]:
+    """The trivial references of all runs; a note in ``notes`` where their test prevalences differ."""
+    refs = references(evaluations.runs)
+    values = {round(float(i.summary["references"]["prevalence"]), 9) for i in evaluations.runs}
+    if len(values) > 1:
+        notes.append(f"test prevalence differs between run directories ({sorted(values)}); references show the mean")
+    return refs
+
+
+def report_markdown(
+    evaluations: Evaluations,
+    tables: dict[str, str],
+    refs: dict[str, float],
+    reference: str,
+    draws: int,
+    seed: int,
+    protocol: str,
+    summary_notes: list[str],
+    report_notes: list[str],
+) -> str:
+    """report.md: method, references, the tables' Markdown (``tables``), Figure 2, notes and run directories."""
+    infos = evaluations.entries()
+    f2 = run_and_method_stats(evaluations, "f2")[1]
+    lines = ["# GAFT study report", ""]
+    lines.append(
+        f"Built from {len(evaluations.runs)} run directories ({len(evaluations)} evaluations). Protocol: {protocol}."
+    )
+    lines.append("")
+    lines.append(
+        "Each repetition's score is the mean over its LOSO directions; a run is summarised by the mean and SD "
+        "over its repetitions, a method by the mean ± SD of its run means (methods without Stage-1 runs, such "
+        "as the frozen backbone: mean ± SD over repetitions). Paired ΔF2 match evaluations on (run, repetition, "
+        f"direction); intervals are {CI_LEVEL:.0%} percentile intervals of a hierarchical bootstrap (runs, then "
+        f"each run's paired evaluations, resampled with replacement) with {draws} draws, seed {seed}, "
+        f"reference method {paper.display_name(reference)} (`{reference}`)."
+    )
+    lines.append("")
+    pi = refs["prevalence"]
+    lines.append(
+        f"Trivial references at test prevalence π = {pi:.4f}: stratified random F2 = π = "
+        f"{refs['stratified_random_f2']:.4f} (the paper's chance line); always hazard F2 = 5π/(4π+1) = "
+        f"{refs['always_hazard_f2']:.4f}. A method is only useful where it beats both."
+    )
+    lines.append("")
+    lines.append(
+        "Runs × repetitions per entry: "
+        + ", ".join(f"`{label}` {f2.row(label)['n_runs']} × {f2.row(label)['n_repetitions']}" for label in infos)
+        + "."
+    )
+    lines.append("")
+    lines += ["## Table 1: LOSO hazard identification", "", tables["table1"], ""]
+    lines += ["## Table 2: within-scenario fit vs cross-scenario transfer", "", tables["table2"]]
+    lo, hi = paper.TABLE2_RANGES["predicted_positive_pct"]
+    zlo, zhi = paper.TABLE2_RANGES["zero_recall_pct"]
+    lines += [
+        f"The paper reports, over its supervised PEFT methods, predicted-positive rates of {lo}–{hi}% and "
+        f"zero recall in {zlo}–{zhi}% of evaluation folds.",
+        "",
+    ]
+    lines += ["## Table 3: pooling control and ablations", "", tables["table3"], ""]
+    lines += ["## Paired ΔF2", "", tables["paired"], ""]
+    lines += ["## Figure 2", "", "![Figure 2: repeated-LOSO F2 and paired ΔF2](figure2.png)", ""]
+    lines.append(
+        "Left: a faint point is one repetition (mean over directions); a coloured circle and bar, one run's mean ± "
+        "SD over repetitions; a black square and bar, the mean ± SD of run means (diamond: a method without "
+        "runs, mean ± SD over its repetitions). Dashed: stratified random; dotted: always hazard. Right: paired "
+        f"ΔF2 of {paper.display_name(reference)} vs each method with {CI_LEVEL:.0%} intervals; hollow grey: the "
+        "paper's."
+    )
+    lines.append("")
+    if summary_notes or report_notes:
+        lines += ["## Notes", ""]
+        lines += [f"- {n}" for n in summary_notes]
+        lines += [f"- {n}" for n in report_notes]
+        lines.append("")
+    lines += ["## Run directories", ""]
+    body = [
+        (f"`{i.label}`", "—" if i.run == NO_RUN else str(i.run), f"`{i.path}`") for label in infos for i in infos[label]
+    ]
+    lines.append(markdown_table(("Entry", "Run", "Directory"), body))
+    return "\n".join(lines)
