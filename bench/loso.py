@@ -17,16 +17,15 @@ import time
 import torch
 
 from gaft.evaluation.features import synthetic_feature_table
-from gaft.evaluation.protocol import run_protocol
+from gaft.evaluation.protocol import ProtocolConfig, run_protocol
 
 
 def _time(table, repetitions: int, chunk: int, backend: str, device: str | None = None) -> tuple[float, dict]:
     with tempfile.TemporaryDirectory() as out:
         start = time.perf_counter()
-        summary = run_protocol(
-            table, out, repetitions=repetitions, chunk=chunk, backend=backend, device=device, progress=False,
-            tensorboard=False,
-        )
+        config = ProtocolConfig(repetitions=repetitions, chunk=chunk, backend=backend, device=device, progress=False,
+                                tensorboard=False)
+        summary = run_protocol(table, out, config)
         return time.perf_counter() - start, summary
 
 

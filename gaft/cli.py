@@ -1,4 +1,4 @@
-"""``gaft`` command line: LightningCLI for fit/validate/test/predict, argparse for the rest."""
+"""``gaft`` command line (wiring only): LightningCLI for fit/validate/test/predict, jsonargparse for the rest."""
 
 from __future__ import annotations
 
@@ -14,46 +14,11 @@ LIGHTNING_COMMANDS = {
 }
 
 
-def _lightning_cli_class():
-    from lightning.pytorch.cli import LightningCLI
-
-    class GaftCLI(LightningCLI):
-        """LightningCLI with gaft's defaults: any LightningModule/DataModule by class_path."""
-
-        def __init__(self, *args, **kwargs) -> None:
-            kwargs.setdefault("subclass_mode_model", True)
-            kwargs.setdefault("subclass_mode_data", True)
-            kwargs.setdefault("save_config_kwargs", {"overwrite": True})
-            super().__init__(*args, **kwargs)
-
-        def add_arguments_to_parser(self, parser) -> None:
-            hook = getattr(self.model_class, "link_cli_arguments", None)
-            if callable(hook):
-                hook(parser)
-
-        def _parse_ckpt_path(self) -> None:
-            # LightningCLI would re-read the module's saved hyperparameters as config values; in gaft the
-            # config on the command line is the authority and a checkpoint only restores state (resume).
-            return
-
-        def before_instantiate_classes(self) -> None:
-            # SPEC §8: bf16-mixed on a GPU, fp32 on the CPU; one config file serves both
-            config = self.config[self.subcommand] if self.subcommand else self.config
-            trainer = config.get("trainer")
-            if trainer is not None:
-                from gaft.modules.precision import effective_precision
-
-                trainer["precision"] = effective_precision(trainer.get("precision"), trainer.get("accelerator"))
-
-    return GaftCLI
-
-
 def lightning_cli(args: Sequence[str] | None = None, run: bool = True):
-    """Build (and by default run) the LightningCLI; ``args`` as for ``LightningCLI(args=...)``."""
-    cli_class = _lightning_cli_class()
-    if args is not None and list(args) == sys.argv[1:]:
-        args = None  # the command line itself: LightningCLI warns when it is given twice
-    return cli_class(args=list(args) if args is not None else None, run=run)
+    """The LightningCLI of :mod:`gaft.pipelines.lightning` (imported only when a Lightning command runs)."""
+    from gaft.pipelines.lightning import lightning_cli as build
+
+    return build(args, run)
 
 
 def _overview() -> str:

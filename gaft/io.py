@@ -1,4 +1,4 @@
-"""Atomic file writes: every result, record and cache entry gaft writes goes through here.
+"""Files: atomic writes (every result, record and cache entry gaft writes goes through here) and file hashes.
 
 The data go to a temporary file in the destination's folder, which then replaces the destination in one
 ``os.replace``: an interrupted run leaves either the old file or the new one, never half of one.
@@ -6,6 +6,7 @@ The data go to a temporary file in the destination's folder, which then replaces
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import tempfile
@@ -41,3 +42,12 @@ def write_json(path: str | os.PathLike, data: Any, **kwargs: Any) -> Path:
     """``data`` as indented JSON with a final newline, written atomically."""
     kwargs.setdefault("indent", 2)
     return atomic_write(path, json.dumps(data, **kwargs) + "\n")
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """sha256 of a file's bytes, read in 1 MiB blocks (weights files, adapter files, caches)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()

@@ -522,7 +522,9 @@ def run_gaft(argv: Sequence[str], log: Path | None) -> int:
 
 # Imported once by the fork server, so every step starts with them loaded. The server itself never runs
 # torch, so its children inherit no thread pools (forking a process whose OpenMP pool has run deadlocks).
-PRELOAD = ("lightning.pytorch", "lightning.pytorch.cli", "gaft.cli", "gaft.modules.features", "gaft.modules.stage1")
+PRELOAD = ("lightning.pytorch", "lightning.pytorch.cli", "gaft.cli", "gaft.pipelines.lightning",
+           "gaft.pipelines.hazard",
+           "gaft.modules.stage1")
 
 
 def _child(argv: list[str], log: str | None) -> None:

@@ -97,7 +97,7 @@ def test_stage2_records_the_ablation_for_table3(tmp_path, one_thread):
     from gaft.adapters import LoRAQKV
     from gaft.adapters.io import save_adapter
     from gaft.backbone import BackboneConfig
-    from gaft.evaluation.stats import load_runs
+    from gaft.evaluation.runs import load_runs
 
     root = make_shortcut_set(tmp_path / "hazard", positives=4, normals=12)
     backbone = BackboneConfig(name="tiny", img_size=42)
@@ -115,7 +115,7 @@ def test_stage2_records_the_ablation_for_table3(tmp_path, one_thread):
     assert (summary["method"], summary["group"], summary["setting"]) == ("gaft_qkv", "rank", "8")
     run = load_runs([out]).runs[0]
     assert run.label == "gaft_qkv[rank=8]" and run.table == "table3"
-    from gaft.modules.features import HazardFeatureExtractor
+    from gaft.modules.extractor import HazardFeatureExtractor
 
     with pytest.raises(ValueError, match="model.group and model.setting go together"):
         HazardFeatureExtractor(backbone=backbone, group="rank")

@@ -29,7 +29,7 @@ CONFIGS = REPO / "configs"
 SKIPPED = ("study",)
 SUBCOMMANDS = {
     "gaft.modules.stage1.GeoAnchoredAdaptation": "fit",
-    "gaft.modules.features.HazardFeatureExtractor": "test",
+    "gaft.modules.extractor.HazardFeatureExtractor": "test",
 }
 STACKED = re.compile(r"stacked on (configs/[\w./-]+\.yaml)")
 pytestmark = [pytest.mark.filterwarnings("ignore::gaft.backbone.RandomInitWarning"),

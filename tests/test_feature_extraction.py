@@ -10,7 +10,9 @@ from gaft.backbone import BackboneConfig, RandomInitWarning
 from gaft.data.hazard_datamodule import HazardDataModule
 from gaft.evaluation.cache import FeatureCache, cache_key
 from gaft.evaluation.features import load_features
-from gaft.modules.features import HazardFeatureExtractor, ProtocolConfig
+from gaft.evaluation.protocol import ProtocolConfig
+from gaft.modules.extractor import HazardFeatureExtractor
+from gaft.pipelines.hazard import cache_records, extract_features
 
 SIZE = 42  # 3×3 patches of 14 px: fast, and still a real rollout over 10 tokens
 
@@ -61,7 +63,7 @@ def _by_hand(model: HazardFeatureExtractor, images: torch.Tensor) -> dict[str, n
 def test_predict_writes_features_equal_to_the_hand_computed_pooling(hazard_root, tmp_path):
     model = _extractor(tmp_path)
     dm = HazardDataModule(str(hazard_root), batch_size=7, variants=2, size=SIZE)
-    _trainer().predict(model, datamodule=dm, return_predictions=False)
+    extract_features(_trainer(), model, dm)
     tables = {p: load_features(tmp_path / "out" / f"features_{p}.npz") for p in ("rollout", "mean", "cls")}
     rows = [0, 4, 11, 12, 17, len(dm.rows) - 1]  # originals of both labels and variants, across batches
     images = torch.stack([dm.dataset[i]["image"] for i in rows])
@@ -97,26 +99,26 @@ def test_cache_keys_separate_pooling_adapter_and_augmentation(hazard_root, tmp_p
     model = _extractor(tmp_path)
     dm = HazardDataModule(str(hazard_root), variants=2, size=SIZE)
     dm.setup()
-    keys = {p: k for p, (k, _) in model.cache_records(dm).items()}
+    keys = {p: k for p, (k, _) in cache_records(model, dm).items()}
     assert len(set(keys.values())) == 3
     other_seed = HazardDataModule(str(hazard_root), variants=2, augment_seed=1, size=SIZE)
     other_seed.setup()
-    assert model.cache_records(other_seed)["rollout"][0] != keys["rollout"]
-    record = model.cache_records(dm)["rollout"][1]
+    assert cache_records(model, other_seed)["rollout"][0] != keys["rollout"]
+    record = cache_records(model, dm)["rollout"][1]
     assert record["adapter"] == "none" and record["backbone"]["img_size"] == SIZE and record["pooling"] == "rollout"
     assert cache_key(record) == keys["rollout"]
     other_backbone = _extractor(tmp_path, pooling="rollout")
     other_backbone.backbone_config.seed = 1  # another random init is another backbone
     other_backbone._weights_sha256 = None
-    assert other_backbone.cache_records(dm)["rollout"][0] != keys["rollout"]
+    assert cache_records(other_backbone, dm)["rollout"][0] != keys["rollout"]
 
 
 def test_cache_entry_of_other_rows_is_a_miss(hazard_root, tmp_path):
     model = _extractor(tmp_path, cache_dir=str(tmp_path / "cache"))
     dm = HazardDataModule(str(hazard_root), variants=1, size=SIZE)
-    _trainer().predict(model, datamodule=dm, return_predictions=False)
+    extract_features(_trainer(), model, dm)
     cache = FeatureCache(tmp_path / "cache")
-    key = model.cache_records(dm)["mean"][0]
+    key = cache_records(model, dm)["mean"][0]
     assert key in cache and cache.get(key, dm.rows.frame_id) is not None
     with pytest.warns(UserWarning, match="other rows"):
         assert cache.get(key, dm.rows.frame_id[::-1]) is None
@@ -138,4 +140,4 @@ def test_bad_settings_are_refused(hazard_root, tmp_path):
     model = _extractor(tmp_path)
     dm = HazardDataModule(str(hazard_root), variants=0, size=56)
     with pytest.raises(ValueError, match="data.size 56 differs from model.backbone.img_size 42"):
-        _trainer().predict(model, datamodule=dm, return_predictions=False)
+        extract_features(_trainer(), model, dm)

@@ -14,7 +14,7 @@ from gaft.cli import lightning_cli, main
 from gaft.evaluation.features import load_features
 from gaft.evaluation.protocol import RESULT_COLUMNS
 from gaft.evaluation.splits import LosoSplitter
-from gaft.modules.features import HazardFeatureExtractor
+from gaft.modules.extractor import HazardFeatureExtractor
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "probe"
 SIZE = 42
@@ -109,7 +109,7 @@ def test_second_run_reads_the_cache_without_a_backbone_forward(first_run, hazard
     counter = ForwardCounter(monkeypatch)
     again = tmp_path / "again"
     cli = lightning_cli(_args("demo_frozen.yaml", hazard_root, again, cache))
-    assert counter.images == 0 and cli.model.features_from_cache and cli.model.images_forwarded == 0
+    assert counter.images == 0 and cli.model.images_forwarded == 0
     summary = json.loads((again / "summary.json").read_text())
     assert summary["feature_cache"] == {**summary["feature_cache"], "hit": True, "images_forwarded": 0}
     assert _results(again) == _results(out)

@@ -55,7 +55,8 @@ def golden_study(out: Path, root: Path) -> dict:
         },
         "methods": [
             {"name": "frozen_rollout", "kind": "frozen", "probe": str(REPO / "configs/probe/frozen_rollout.yaml")},
-            {"name": "sup_lora_qkv", "kind": "supervised", "config": str(REPO / "configs/baselines/demo_sup_lora_qkv.yaml")},
+            {"name": "sup_lora_qkv", "kind": "supervised",
+             "config": str(REPO / "configs/baselines/demo_sup_lora_qkv.yaml")},
             {"name": "gaft_qkv", "kind": "gaft", "probe": str(REPO / "configs/probe/gaft.yaml"),
              "stage1": [str(REPO / "configs/gaft/demo.yaml"), str(REPO / "configs/gaft/demo_qkv.yaml")]},
             {"name": "gaft_qkv_mlp", "kind": "gaft", "probe": str(REPO / "configs/probe/gaft.yaml"),

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from gaft.evaluation.features import FeatureTable, synthetic_feature_table
-from gaft.evaluation.protocol import ProtocolError, run_protocol
+from gaft.evaluation.protocol import ProtocolConfig, ProtocolError, run_protocol
 from gaft.evaluation.splits import LosoSplitter, grouped_stratified_folds
 from gaft.heads import ProbeConfig
 
@@ -21,8 +21,9 @@ def _table(signal="none", seed=0, **kw):
 
 
 def _run(table, out, **kw):
+    meta = {k: kw.pop(k) for k in ("method", "run", "adapter_params") if k in kw}
     kw = {"repetitions": 2, "chunk": 2, "probe": FAST, "progress": False, "tensorboard": False, **kw}
-    return run_protocol(table, out, **kw)
+    return run_protocol(table, out, ProtocolConfig(**kw), meta)
 
 
 def _rows(out):

@@ -9,8 +9,8 @@ def test_gaft_loso_runs_prints_and_logs(tmp_path, capsys):
     table.meta.update({"method": "frozen_rollout", "pooling": "rollout"})
     features = save_features(tmp_path / "features.npz", table)
     out = tmp_path / "loso"
-    args = ["loso", "--features", str(features), "--out", str(out), "--repetitions", "2", "--chunk", "2",
-            "--steps", "30", "--no-progress", "--run", "1"]
+    args = ["loso", "--features", str(features), "--out", str(out), "--protocol.repetitions", "2",
+            "--protocol.chunk", "2", "--protocol.probe.steps", "30", "--protocol.progress", "false", "--run", "1"]
     assert main(args) == 0
     printed = capsys.readouterr().out
     assert "frozen_rollout, run 1: 2 repetitions × 2 directions" in printed
@@ -25,5 +25,6 @@ def test_gaft_loso_runs_prints_and_logs(tmp_path, capsys):
 
 def test_gaft_loso_reports_a_bad_feature_file(tmp_path, capsys):
     (tmp_path / "f.npz").write_bytes(b"nope")
-    assert main(["loso", "--features", str(tmp_path / "f.npz"), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    assert main(["loso", "--features", str(tmp_path / "f.npz"), "--out", str(tmp_path / "o"),
+                 "--protocol.progress", "false"]) == 2
     assert "not a readable .npz" in capsys.readouterr().err

@@ -3,6 +3,7 @@
 import csv
 import json
 import logging
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -16,9 +17,10 @@ from gaft.backbone import BackboneConfig
 from gaft.cli import main
 from gaft.commands.supervised import instantiate
 from gaft.evaluation.features import FeatureTable, synthetic_feature_table
-from gaft.evaluation.protocol import RESULT_COLUMNS, ProtocolError, read_results, run_protocol
+from gaft.evaluation.protocol import RESULT_COLUMNS, ProtocolConfig, ProtocolError, read_results, run_protocol
 from gaft.evaluation.splits import LosoSplitter
-from gaft.modules.supervised import LEAKAGE_CAVEAT, SupervisedAdaptation, SupervisedBaseline, pair_seed
+from gaft.modules.supervised import SupervisedAdaptation
+from gaft.pipelines.supervised import LEAKAGE_CAVEAT, SupervisedBaseline, pair_seed
 
 REPO = Path(__file__).resolve().parents[1]
 BASELINES = REPO / "configs" / "baselines"
@@ -123,16 +125,16 @@ def _frames(table: FeatureTable) -> FeatureTable:
 
 def test_per_split_features_give_the_confusions_of_the_shared_table(tmp_path):
     table = synthetic_feature_table({"a": 8, "b": 7}, normals=60, variants=3, dim=8, signal="shared", seed=1)
-    kw = dict(repetitions=3, folds=3, chunk=3, progress=False, tensorboard=False)
-    shared = run_protocol(table, tmp_path / "shared", **kw)
+    cfg = ProtocolConfig(repetitions=3, folds=3, chunk=3, progress=False, tensorboard=False)
+    shared = run_protocol(table, tmp_path / "shared", cfg)
     calls = []
 
     def features_for(repetition, direction):
         calls.append((repetition, direction))
         return table
 
-    per = run_protocol(_frames(table), tmp_path / "per", features_for=features_for, method_settings={"x": 1},
-                       **{**kw, "tensorboard": True})
+    per = run_protocol(_frames(table), tmp_path / "per", replace(cfg, tensorboard=True), features_for=features_for,
+                       method_settings={"x": 1})
     assert calls == [(r, d) for r in range(3) for d in range(2)]
     assert list((tmp_path / "per" / "tensorboard").glob("events.out.tfevents.*"))
     a, b = read_results(tmp_path / "shared" / "results.csv"), read_results(tmp_path / "per" / "results.csv")
@@ -144,26 +146,26 @@ def test_per_split_features_give_the_confusions_of_the_shared_table(tmp_path):
 
 def test_per_split_resume_evaluates_only_missing_pairs_and_refuses_other_settings(tmp_path):
     table = synthetic_feature_table({"a": 6, "b": 6}, normals=40, variants=2, dim=6, signal="shared", seed=2)
-    kw = dict(repetitions=2, folds=3, progress=False, tensorboard=False, method_settings={"lr": 1e-3})
-    run_protocol(_frames(table), tmp_path, features_for=lambda r, d: table, **kw)
+    cfg = ProtocolConfig(repetitions=2, folds=3, progress=False, tensorboard=False)
+    kw = dict(method_settings={"lr": 1e-3})
+    run_protocol(_frames(table), tmp_path, cfg, features_for=lambda r, d: table, **kw)
     results = tmp_path / "results.csv"
     lines = results.read_text().splitlines()
     results.write_text("\n".join([lines[0], *lines[1:3], lines[4]]) + "\n")  # drop (1, 0)
     calls = []
-    run_protocol(_frames(table), tmp_path, features_for=lambda r, d: calls.append((r, d)) or table, **kw)
+    run_protocol(_frames(table), tmp_path, cfg, features_for=lambda r, d: calls.append((r, d)) or table, **kw)
     assert calls == [(1, 0)]
     assert [(r["repetition"], r["direction"]) for r in read_results(results)] == [(0, 0), (0, 1), (1, 0), (1, 1)]
     with pytest.raises(ProtocolError, match="method_settings"):
-        run_protocol(_frames(table), tmp_path, features_for=lambda r, d: table,
-                     **{**kw, "method_settings": {"lr": 1e-2}})
+        run_protocol(_frames(table), tmp_path, cfg, features_for=lambda r, d: table, method_settings={"lr": 1e-2})
 
 
 def test_per_split_features_must_list_the_same_rows(tmp_path):
     table = synthetic_feature_table({"a": 5, "b": 5}, normals=30, variants=2, dim=4, seed=3)
     other = synthetic_feature_table({"a": 5, "b": 5}, normals=31, variants=2, dim=4, seed=3)
     with pytest.raises(ProtocolError, match=r"features_for\(0, 0\) returned .* other rows"):
-        run_protocol(_frames(table), tmp_path, repetitions=1, folds=3, progress=False, tensorboard=False,
-                     features_for=lambda r, d: other)
+        config = ProtocolConfig(repetitions=1, folds=3, progress=False, tensorboard=False)
+        run_protocol(_frames(table), tmp_path, config, features_for=lambda r, d: other)
 
 
 # gaft supervised end to end ---------------------------------------------------------------------
@@ -216,7 +218,7 @@ def test_single_training_per_direction_notes_the_leak_and_resumes(shortcut_root,
     args = _args("sup_lora_qkv.yaml", shortcut_root, out, "--retrain_every_repetition", "false",
                  "--adapter.init_args.r", "2")
     baseline = instantiate(args)
-    with caplog.at_level(logging.WARNING, logger="gaft.modules.supervised"):
+    with caplog.at_level(logging.WARNING, logger="gaft.pipelines.supervised"):
         summary = baseline.run()
     assert baseline.trained_pairs == [(0, 0), (0, 1)]  # one training per direction, on repetition 0
     assert sorted(p.name for p in (out / "models").iterdir()) == ["rep000_dir0", "rep000_dir1"]

@@ -14,7 +14,7 @@ trainer:
   enable_checkpointing: false
   default_root_dir: runs/probe/demo_frozen
 model:
-  class_path: gaft.modules.features.HazardFeatureExtractor
+  class_path: gaft.modules.extractor.HazardFeatureExtractor
   init_args:
     backbone:
       name: tiny

@@ -13,7 +13,7 @@ trainer:
   enable_checkpointing: false
   default_root_dir: runs/probe/frozen_cls  # config.yaml of the run lands here
 model:
-  class_path: gaft.modules.features.HazardFeatureExtractor
+  class_path: gaft.modules.extractor.HazardFeatureExtractor
   init_args:
     backbone:
       name: dinov2_vits14

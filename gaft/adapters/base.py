@@ -190,6 +190,11 @@ class Adapter:
                 return {"name": name, "init_args": dict(self._init_args)}
         return {"class_path": f"{cls.__module__}.{cls.__qualname__}", "init_args": dict(self._init_args)}
 
+    def class_spec(self) -> dict[str, Any]:
+        """``{"class_path": ..., "init_args": {...}}``: the config form jsonargparse and LightningCLI read back."""
+        cls = type(self)
+        return {"class_path": f"{cls.__module__}.{cls.__qualname__}", "init_args": dict(self._init_args)}
+
     def __repr__(self) -> str:
         args = ", ".join(f"{k}={v!r}" for k, v in self._init_args.items())
         state = "not injected" if self._backbone is None else f"{len(self._layers)} layers"

@@ -8,7 +8,8 @@ Lightning commands. A command module defines:
 - ``add_arguments(parser)``: adds its arguments to a ``jsonargparse.ArgumentParser`` that already has
   ``--config``; arguments come from the dataclasses and signatures the code itself uses
   (``parser.add_class_arguments(ProtocolConfig, "protocol")``), so defaults live in one place;
-- ``run(cfg) -> int``: does the work from the parsed ``jsonargparse.Namespace`` (import heavy modules inside);
+- ``run(cfg) -> int``: does the work from the parsed ``jsonargparse.Namespace``, whose dataclass groups and
+  ``class_path`` values are already objects (import heavy modules inside);
 
 or, for a command with verbs (``gaft data index``), ``VERBS: dict[name, Verb]`` instead of the two functions.
 Modules are found by name, so adding a command is adding a file; ``NAME`` overrides the module name.
@@ -72,7 +73,7 @@ def build_parser(name: str, module: ModuleType):
 def run_command(name: str, module: ModuleType, argv: list[str]) -> int:
     """Parse ``argv`` with the command's parser and run it; returns the exit status."""
     parser = build_parser(name, module)
-    cfg = parser.parse_args(argv)
+    cfg = parser.instantiate_classes(parser.parse_args(argv))  # dataclass groups and class_path values → objects
     verbs: dict[str, Verb] | None = getattr(module, "VERBS", None)
     if verbs:
         verb = cfg.verb

@@ -1,34 +1,28 @@
-"""``gaft loso``: the repeated leave-one-scenario-out hazard protocol on a feature file (SPEC §9)."""
+"""Run the repeated leave-one-scenario-out hazard protocol on a feature file (docs/method.md §9).
+
+    gaft loso --features runs/probe/frozen_rollout/features_mean.npz --out runs/probe/frozen_mean \\
+              --protocol.repetitions 50 --method frozen_mean
+
+Every protocol setting is a ``--protocol.*`` key (``--protocol.folds``, ``--protocol.probe.steps``, ...), with
+the defaults of :class:`gaft.evaluation.protocol.ProtocolConfig`; ``--config FILE`` reads them from YAML.
+"""
 
 from __future__ import annotations
-
-import argparse
 
 HELP = "run the repeated-LOSO hazard protocol (probe, threshold, test) on a cached feature file"
 
 
-def configure(parser: argparse.ArgumentParser) -> None:
-    from gaft.heads.probe import ProbeConfig
+def add_arguments(parser) -> None:
+    from gaft.evaluation.protocol import ProtocolConfig
 
-    d = ProbeConfig()
     parser.add_argument("--features", required=True, help="feature file (.npz) of one backbone")
     parser.add_argument("--out", required=True, help="output directory (resumed when it holds the same protocol)")
-    parser.add_argument("--repetitions", type=int, default=50, help="repetitions R (default: %(default)s)")
-    parser.add_argument("--seed", type=int, default=0, help="protocol seed; splits depend on it only (default: 0)")
-    parser.add_argument("--folds", type=int, default=5, help="inner CV folds (default: %(default)s)")
-    parser.add_argument("--beta", type=float, default=2.0, help="beta of F_beta (default: %(default)s)")
-    parser.add_argument("--normal-split-by", choices=("frame", "sequence"), default="frame")
-    parser.add_argument("--method", default=None, help="method name in summary.json (default: from the file)")
-    parser.add_argument("--run", type=int, default=None, help="Stage-1 run index (default: from the file)")
-    parser.add_argument("--adapter-params", type=int, default=None, help="trainable adapter parameters")
-    parser.add_argument("--chunk", type=int, default=10, help="repetitions trained per batch (default: %(default)s)")
-    parser.add_argument("--lr", type=float, default=d.lr, help="probe AdamW learning rate (default: %(default)s)")
-    parser.add_argument("--steps", type=int, default=d.steps, help="probe full-batch steps (default: %(default)s)")
-    parser.add_argument("--weight-decay", type=float, default=d.weight_decay, help="probe weight decay")
-    parser.add_argument("--focal-alpha", type=float, default=d.alpha, help="focal alpha of positives")
-    parser.add_argument("--focal-gamma", type=float, default=d.gamma, help="focal gamma")
-    parser.add_argument("--no-tensorboard", action="store_true", help="do not write TensorBoard logs")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_dataclass_arguments(ProtocolConfig, "protocol")
+    parser.add_argument("--method", type=str | None, default=None,
+                        help="method name in summary.json (default: from the file)")
+    parser.add_argument("--run", type=int | None, default=None, help="Stage-1 run index (default: from the file)")
+    parser.add_argument("--adapter_params", type=int | None, default=None,
+                        help="trainable adapter parameters (default: from the file)")
 
 
 def format_summary(summary: dict) -> str:
@@ -57,37 +51,19 @@ def format_summary(summary: dict) -> str:
     )
 
 
-def run(args: argparse.Namespace) -> int:
+def run(cfg) -> int:
     import sys
 
     from gaft.evaluation.features import FeatureFileError
     from gaft.evaluation.protocol import ProtocolError, run_protocol
     from gaft.evaluation.splits import SplitError
-    from gaft.heads.probe import ProbeConfig
 
+    meta = {"method": cfg.method, "run": cfg.run, "adapter_params": cfg.adapter_params}
     try:
-        probe = ProbeConfig(
-            lr=args.lr, steps=args.steps, weight_decay=args.weight_decay, alpha=args.focal_alpha, gamma=args.focal_gamma
-        )
-        summary = run_protocol(
-            args.features,
-            args.out,
-            repetitions=args.repetitions,
-            seed=args.seed,
-            folds=args.folds,
-            beta=args.beta,
-            probe=probe,
-            normal_split_by=args.normal_split_by,
-            method=args.method,
-            run=args.run,
-            adapter_params=args.adapter_params,
-            chunk=args.chunk,
-            progress=not args.no_progress,
-            tensorboard=not args.no_tensorboard,
-        )
+        summary = run_protocol(cfg.features, cfg.out, cfg.protocol, meta)
     except (FeatureFileError, ProtocolError, SplitError, ValueError) as err:
         print(f"gaft loso: {err}", file=sys.stderr)
         return 2
     print(format_summary(summary))
-    print(f"results: {args.out}/results.csv, summary: {args.out}/summary.json")
+    print(f"results: {cfg.out}/results.csv, summary: {cfg.out}/summary.json")
     return 0

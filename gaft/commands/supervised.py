@@ -3,7 +3,7 @@
     gaft supervised --config configs/baselines/sup_lora_qkv_mlp.yaml --data.root HAZARD_DIR \\
         --backbone.weights dinov2_vits14_pretrain.pth --seed 3
 
-The config holds the init arguments of :class:`gaft.modules.supervised.SupervisedBaseline` in the
+The config holds the init arguments of :class:`gaft.pipelines.supervised.SupervisedBaseline` in the
 ``class_path``/``init_args`` style of the LightningCLI configs; several ``--config`` files merge in
 order, any value can be overridden with a dotted flag (``--trainer.max_epochs 2``,
 ``--adapter.init_args.r 8``), and ``--print_config`` shows the merged result.
@@ -18,7 +18,7 @@ def build_parser():
     """The jsonargparse parser of ``gaft supervised`` (top-level keys: the runner's init arguments)."""
     from jsonargparse import ActionConfigFile, ArgumentParser
 
-    from gaft.modules.supervised import SupervisedBaseline
+    from gaft.pipelines.supervised import SupervisedBaseline
 
     parser = ArgumentParser(prog="gaft supervised", description=HELP, default_meta=False)
     parser.add_argument("--config", action=ActionConfigFile, help="config file(s) (YAML), merged in order")
@@ -28,7 +28,7 @@ def build_parser():
 
 def instantiate(argv: list[str]):
     """Parse ``argv`` and build the :class:`SupervisedBaseline` it describes (without running it)."""
-    from gaft.modules.supervised import SupervisedBaseline
+    from gaft.pipelines.supervised import SupervisedBaseline
 
     parser = build_parser()
     config = parser.parse_args(argv)

@@ -20,6 +20,7 @@ from typing import Any
 import lightning.pytorch as pl
 import numpy as np
 import torch
+from torch import Tensor
 from torch.utils.data import DataLoader, Dataset
 
 from gaft.data.augment import AugmentConfig, augment, variant_id
@@ -222,5 +223,22 @@ class HazardDataModule(pl.LightningDataModule):
         return self._loader()
 
 
-__all__ = ["HazardDataModule", "HazardDataset", "HazardRows", "hazard_rows", "manifest_fingerprint"]
+class LabelledRows(Dataset):
+    """Rows ``indices`` of a hazard dataset with their labels: ``image`` [3, S, S], ``label`` [] float, ``index``."""
+
+    def __init__(self, dataset: HazardDataset, indices: np.ndarray) -> None:
+        self.dataset = dataset
+        self.indices = np.asarray(indices, dtype=np.int64)
+        self.labels = torch.as_tensor(dataset.rows.label[self.indices], dtype=torch.float32)
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, item: int) -> dict[str, Tensor]:
+        out = self.dataset[int(self.indices[item])]
+        out["label"] = self.labels[item]
+        return out
+
+
+__all__ = ["HazardDataModule", "HazardDataset", "HazardRows", "LabelledRows", "hazard_rows", "manifest_fingerprint"]
 

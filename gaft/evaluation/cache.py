@@ -26,15 +26,6 @@ from gaft.io import atomic_write
 CACHE_FORMAT = 1
 
 
-def file_sha256(path: str | Path) -> str:
-    """sha256 of a file's bytes, read in 1 MiB blocks."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def cache_key(record: Mapping[str, Any]) -> str:
     """Key of a cache entry: sha256 of the canonical JSON of ``record`` (sorted keys) and the cache format."""
     text = json.dumps({"cache_format": CACHE_FORMAT, **record}, sort_keys=True, separators=(",", ":"))

@@ -7,7 +7,7 @@ All probes of a chunk of repetitions (inner and outer, every direction) are trai
 :func:`gaft.heads.probe.fit_probes`.
 
 A method whose backbone is trained inside the protocol (the supervised baselines of SPEC §10) has one
-feature table per (repetition, direction): ``run_protocol(frames, out, features_for=fn)`` asks
+feature table per (repetition, direction): ``run_protocol(frames, out, config, meta, features_for=fn)`` asks
 ``fn(repetition, direction)`` for that table, only for pairs not yet in ``results.csv``, and evaluates
 each pair on its own (a chunk of one split), with the same splits, threshold rule and files.
 
@@ -30,18 +30,20 @@ import io
 import json
 import math
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from gaft.evaluation import schema
 from gaft.evaluation.features import FeatureTable, load_features
 from gaft.evaluation.metrics import always_positive_fbeta, best_threshold, confusion, stratified_random_fbeta
 from gaft.evaluation.schema import RESULT_COLUMNS, RESULTS_FILE, SUMMARY_FILE
 from gaft.evaluation.splits import LosoSplitter, Split
 from gaft.heads.probe import ProbeConfig, fit_probes, fit_probes_sequential
 from gaft.io import atomic_write
+from gaft.records import differences
 
 PROTOCOL_FILE = "protocol.json"
 SUMMARY_METRICS = ("f2", "recall", "precision", "inner_cv_f2", "outer_train_f2", "predicted_positive_rate")
@@ -156,30 +158,12 @@ def _results_text(rows: list[dict[str, Any]]) -> str:
     return buffer.getvalue()
 
 
-def _parse_row(raw: dict[str, str], file: Path, line: int) -> dict[str, Any]:
-    try:
-        row: dict[str, Any] = {}
-        for c in RESULT_COLUMNS:
-            text = raw[c]
-            if c in ("heldout_scenario", "split_id"):
-                row[c] = text
-            elif c in ("repetition", "direction", "tp", "fp", "fn", "tn", "zero_recall"):
-                row[c] = int(text)
-            else:
-                row[c] = float(text)
-        return row
-    except (KeyError, TypeError, ValueError) as err:
-        raise ProtocolError(f"{file}, line {line}: malformed row ({err}); delete the file to start over") from err
-
-
 def read_results(path: Path) -> list[dict[str, Any]]:
-    """Rows of an existing ``results.csv`` (typed), in file order."""
-    with path.open(newline="") as handle:
-        reader = csv.DictReader(handle)
-        missing = [c for c in RESULT_COLUMNS if c not in (reader.fieldnames or [])]
-        if missing:
-            raise ProtocolError(f"{path}, line 1: missing column(s) {', '.join(missing)}")
-        return [_parse_row(raw, path, i + 2) for i, raw in enumerate(reader)]
+    """Rows of an existing ``results.csv`` (typed), in file order; a malformed file is a :class:`ProtocolError`."""
+    try:
+        return schema.read_results(path)
+    except schema.ResultsFileError as err:
+        raise ProtocolError(f"{err}; delete the file to start over") from err
 
 
 def _complete_prefix(rows: list[dict[str, Any]], k: int) -> int:
@@ -261,12 +245,7 @@ def _check_settings(out: Path, settings: dict[str, Any]) -> None:
         recorded = json.loads(file.read_text()).get("settings", {})
     except (json.JSONDecodeError, AttributeError) as err:
         raise ProtocolError(f"{file}: not a protocol record ({err})") from err
-    differing = [
-        f"{key}: recorded {recorded.get(key)!r}, requested {settings[key]!r}"
-        for key in settings
-        if recorded.get(key) != settings[key]
-    ]
-    differing += [f"{key}: recorded {recorded[key]!r}, requested none" for key in recorded if key not in settings]
+    differing = differences(recorded, settings)
     if differing:
         raise ProtocolError(
             f"{out} holds an evaluation with other settings; use another output directory or the same settings. "
@@ -274,27 +253,71 @@ def _check_settings(out: Path, settings: dict[str, Any]) -> None:
         )
 
 
+@dataclass
+class ProtocolConfig:
+    """Settings of the repeated-LOSO protocol; the defaults are the paper's (docs/method.md §9).
+
+    Args:
+        repetitions: R, repetitions to have when done.
+        seed: protocol seed; splits depend on (seed, repetition) only, so methods pair.
+        folds: inner cross-validation folds.
+        beta: β of F_β (the result column is named ``f2`` whatever β is).
+        normal_split_by: ``frame`` or ``sequence`` (whole approach runs go to one side).
+        chunk: repetitions whose probes train in one batch (memory grows with it).
+        probe: probe training settings.
+        tensorboard: write TensorBoard logs under ``OUT/tensorboard``.
+        progress: show a progress bar over repetitions.
+        backend: ``batched`` (:func:`gaft.heads.probe.fit_probes`) or ``sequential`` (the oracle).
+        device: where the batched backend trains (``None``: CPU; e.g. ``cuda``).
+    """
+
+    repetitions: int = 50
+    seed: int = 0
+    folds: int = 5
+    beta: float = 2.0
+    normal_split_by: str = "frame"
+    chunk: int = 10
+    probe: ProbeConfig = field(default_factory=ProbeConfig)
+    tensorboard: bool = True
+    progress: bool = True
+    backend: str = "batched"
+    device: str | None = None
+
+    def __post_init__(self) -> None:
+        if isinstance(self.probe, Mapping):
+            self.probe = ProbeConfig(**self.probe)
+        if self.backend not in BACKENDS:
+            raise ProtocolError(f"protocol.backend must be one of {BACKENDS}, got {self.backend!r}")
+        if self.repetitions < 1 or self.chunk < 1:
+            raise ProtocolError(f"protocol.repetitions and protocol.chunk must be at least 1, got {self.repetitions} "
+                                f"and {self.chunk}")
+        if self.beta <= 0:
+            raise ProtocolError(f"protocol.beta must be positive, got {self.beta}")
+        if self.normal_split_by not in ("frame", "sequence"):
+            raise ProtocolError(f"protocol.normal_split_by must be 'frame' or 'sequence', got {self.normal_split_by!r}")
+
+    @classmethod
+    def coerce(cls, value: ProtocolConfig | Mapping[str, Any] | None) -> ProtocolConfig:
+        """A config from itself, a mapping of its fields (unknown keys are refused by name), or ``None``."""
+        if value is None:
+            return cls()
+        if isinstance(value, cls):
+            return value
+        if not isinstance(value, Mapping):
+            raise TypeError(f"protocol must be a ProtocolConfig or a mapping, got {type(value).__name__}")
+        unknown = sorted(set(value) - set(cls.__dataclass_fields__))
+        if unknown:
+            raise ProtocolError(f"unknown protocol key(s) {unknown}; known: {sorted(cls.__dataclass_fields__)}")
+        return cls(**value)
+
+
 def run_protocol(
     features: FeatureTable | str | Path,
     out_dir: str | Path,
-    repetitions: int = 50,
-    seed: int = 0,
-    folds: int = 5,
-    beta: float = 2.0,
-    probe: ProbeConfig | None = None,
-    normal_split_by: str = "frame",
-    method: str | None = None,
-    run: int | None = None,
-    adapter_params: int | None = None,
-    chunk: int = 10,
-    backend: str = "batched",
-    device: str | None = None,
-    progress: bool = True,
-    tensorboard: bool = True,
-    extra_summary: Mapping[str, Any] | None = None,
+    config: ProtocolConfig | Mapping[str, Any] | None = None,
+    meta: Mapping[str, Any] | None = None,
     features_for: Callable[[int, int], FeatureTable] | None = None,
     method_settings: Mapping[str, Any] | None = None,
-    notes: list[str] | None = None,
 ) -> dict[str, Any]:
     """Run (or continue) the repeated-LOSO protocol on a feature table; returns the summary.
 
@@ -302,53 +325,40 @@ def run_protocol(
         features: a :class:`FeatureTable` or the path of a feature file; with ``features_for``, the table
             that defines the rows (its ``features`` are not used and may have zero columns).
         out_dir: output directory (created; resumed when it holds the same protocol).
-        repetitions: R, repetitions to have when done.
-        seed: protocol seed; splits depend on (seed, repetition) only.
-        folds: inner CV folds.
-        beta: β of F_β (the column is named ``f2`` whatever β is).
-        probe: probe training settings (default: :class:`ProbeConfig`'s, SPEC §9).
-        normal_split_by: ``frame`` or ``sequence``.
-        method, run, adapter_params: recorded in the summary; default to the features' ``meta``.
-        chunk: repetitions whose probes are trained in one batch (memory ∝ chunk).
-        backend: ``batched`` (:func:`fit_probes`) or ``sequential`` (the oracle, for checks and timing).
-        device: where the batched backend trains (default CPU; e.g. ``cuda``).
-        progress: show a progress bar over repetitions.
-        tensorboard: write TensorBoard logs under ``out_dir/tensorboard``.
-        extra_summary: further top-level keys of ``summary.json`` (e.g. ``group``/``setting`` of an ablation).
+        config: the protocol settings (:class:`ProtocolConfig`; default: the paper's).
+        meta: what the summary records about the evaluated method: ``method``, ``run`` and ``adapter_params``
+            (default: the features' ``meta``), ``notes`` (appended to the summary's notes), and any further
+            top-level keys of ``summary.json`` (e.g. ``group``/``setting`` of an ablation).
         features_for: ``(repetition, direction) -> FeatureTable`` with the rows of ``features`` in the same
             order: each pair is evaluated on its own features (a method trained per split). It is called
             only for pairs missing from ``results.csv``, in (repetition, direction) order; ``chunk`` and the
             progress bar do not apply (the callable reports its own progress).
         method_settings: settings of the method that produces the features (e.g. its training); recorded
             in ``protocol.json`` and compared on resume like the protocol's own.
-        notes: further notes of ``summary.json`` (after the protocol's and the features' ``meta`` notes).
     """
     table = features if isinstance(features, FeatureTable) else load_features(features)
-    notes_extra = list(notes or [])
-    probe = probe or ProbeConfig()
-    if backend not in BACKENDS:
-        raise ProtocolError(f"backend must be one of {BACKENDS}, got {backend!r}")
-    if repetitions < 1 or chunk < 1:
-        raise ProtocolError(f"repetitions and chunk must be at least 1, got {repetitions} and {chunk}")
-    if beta <= 0:
-        raise ProtocolError(f"beta must be positive, got {beta}")
-    splitter = LosoSplitter(table, seed=seed, folds=folds, normal_split_by=normal_split_by)
-    meta = table.meta
-    method = method or meta.get("method") or "unknown"
-    run = meta.get("run") if run is None else run
-    adapter_params = int(meta.get("adapter_params") or 0) if adapter_params is None else int(adapter_params)
+    cfg = ProtocolConfig.coerce(config)
+    given = dict(meta or {})
+    notes_extra = [str(n) for n in given.pop("notes", None) or []]
+    splitter = LosoSplitter(table, seed=cfg.seed, folds=cfg.folds, normal_split_by=cfg.normal_split_by)
+    table_meta = table.meta
+    method = given.pop("method", None) or table_meta.get("method") or "unknown"
+    run = given.pop("run", None)
+    run = table_meta.get("run") if run is None else run
+    adapter_params = given.pop("adapter_params", None)
+    adapter_params = int(table_meta.get("adapter_params") or 0) if adapter_params is None else int(adapter_params)
     settings = json.loads(
         json.dumps(
             {
-                "seed": int(seed),
-                "folds": int(folds),
-                "beta": float(beta),
-                "normal_split_by": normal_split_by,
+                "seed": int(cfg.seed),
+                "folds": int(cfg.folds),
+                "beta": float(cfg.beta),
+                "normal_split_by": cfg.normal_split_by,
                 "scenarios": splitter.scenarios,
-                "probe": probe.to_dict(),
-                "chunk": int(chunk),
-                "backend": backend,
-                "device": str(device or "cpu"),
+                "probe": cfg.probe.to_dict(),
+                "chunk": int(cfg.chunk),
+                "backend": cfg.backend,
+                "device": str(cfg.device or "cpu"),
                 "features": table.fingerprint(),
                 "method": method,
                 "run": run,
@@ -363,19 +373,18 @@ def run_protocol(
     _check_settings(out, settings)
     atomic_write(
         out / PROTOCOL_FILE,
-        json.dumps({"settings": settings, "repetitions": int(repetitions), "columns": list(RESULT_COLUMNS)}, indent=2),
+        json.dumps({"settings": settings, "repetitions": int(cfg.repetitions), "columns": list(RESULT_COLUMNS)},
+                   indent=2),
     )
 
     k = splitter.k
     rows = read_results(out / RESULTS_FILE) if (out / RESULTS_FILE).is_file() else []
-    writer = _tensorboard(out) if tensorboard else None
+    writer = _tensorboard(out) if cfg.tensorboard else None
     try:
         if features_for is not None:
-            rows = _run_per_split(table, splitter, features_for, rows, out, repetitions, folds, beta, probe, backend,
-                                  device, writer)
+            rows = _run_per_split(table, splitter, features_for, rows, out, cfg, writer)
         else:
-            rows = _run_chunks(table, splitter, rows, out, repetitions, folds, beta, probe, chunk, backend, device,
-                               writer, progress)
+            rows = _run_chunks(table, splitter, rows, out, cfg, writer)
     except BaseException:
         if writer is not None:
             writer.close()
@@ -385,24 +394,24 @@ def run_protocol(
         "method": method,
         "run": run,
         "adapter_params": adapter_params,
-        "pooling": meta.get("pooling"),
+        "pooling": table_meta.get("pooling"),
     }
     for key in SUMMARY_PASSTHROUGH:
-        if key in meta:
-            header[key] = meta[key]
-    header.update(extra_summary or {})
+        if key in table_meta:
+            header[key] = table_meta[key]
+    header.update(given)
     notes = [
-        f"F_beta with beta={beta:g}; recall is 0 without positives and precision is 0 where a direction "
+        f"F_beta with beta={cfg.beta:g}; recall is 0 without positives and precision is 0 where a direction "
         "predicts no hazard",
         "mean and SD (ddof=1) over repetition scores; a repetition score is the mean over its "
         f"{k} directions",
         "references use the mean test prevalence over the evaluated directions",
     ]
-    if backend != "batched":
-        notes.append(f"probes trained by the {backend} backend")
-    notes += [str(n) for n in meta.get("notes", []) if isinstance(meta.get("notes"), list)]
-    notes += [str(n) for n in notes_extra]
-    summary = summarise(rows, table, settings, repetitions, header, notes)
+    if cfg.backend != "batched":
+        notes.append(f"probes trained by the {cfg.backend} backend")
+    notes += [str(n) for n in table_meta.get("notes", []) if isinstance(table_meta.get("notes"), list)]
+    notes += notes_extra
+    summary = summarise(rows, table, settings, cfg.repetitions, header, notes)
     atomic_write(out / SUMMARY_FILE, json.dumps(summary, indent=2))
     if writer is not None:
         _log_hparams(writer, settings, summary)
@@ -410,18 +419,18 @@ def run_protocol(
     return summary
 
 
-def _run_chunks(table, splitter, rows, out, repetitions, folds, beta, probe, chunk, backend, device, writer,
-                progress) -> list[dict[str, Any]]:
+def _run_chunks(table, splitter, rows, out, cfg: ProtocolConfig, writer) -> list[dict[str, Any]]:
     """Evaluate the missing repetitions on one feature table, a chunk of repetitions per probe batch."""
+    repetitions, chunk = cfg.repetitions, cfg.chunk
     start = _complete_prefix(rows, splitter.k)
     rows = [r for r in rows if r["repetition"] < start]
-    bar = _progress(progress, repetitions, min(start, repetitions))
+    bar = _progress(cfg.progress, repetitions, min(start, repetitions))
     try:
         first_chunk = start // chunk
         for c in range(first_chunk, -(-repetitions // chunk)):
             block = range(c * chunk, (c + 1) * chunk)  # full aligned width, see module docstring
             splits = [sp for r in block for sp in splitter.splits(r)]
-            result = evaluate_chunk(table, splits, folds, beta, probe, backend, device)
+            result = evaluate_chunk(table, splits, cfg.folds, cfg.beta, cfg.probe, cfg.backend, cfg.device)
             keep = [r for r in result.rows if start <= r["repetition"] < repetitions]
             rows.extend(keep)
             atomic_write(out / RESULTS_FILE, _results_text(rows))
@@ -450,19 +459,18 @@ def _check_same_rows(frames: FeatureTable, table: FeatureTable, repetition: int,
         )
 
 
-def _run_per_split(frames, splitter, features_for, rows, out, repetitions, folds, beta, probe, backend, device,
-                   writer) -> list[dict[str, Any]]:
+def _run_per_split(frames, splitter, features_for, rows, out, cfg: ProtocolConfig, writer) -> list[dict[str, Any]]:
     """Evaluate every missing (repetition, direction) on the table ``features_for`` gives for it."""
     done = {(r["repetition"], r["direction"]) for r in rows}
     scores: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
-    for rep in range(repetitions):
+    for rep in range(cfg.repetitions):
         new = []
         for sp in splitter.splits(rep):
             if (rep, sp.direction) in done:
                 continue
             table = features_for(rep, sp.direction)
             _check_same_rows(frames, table, rep, sp.direction)
-            result = evaluate_chunk(table, [sp], folds, beta, probe, backend, device)
+            result = evaluate_chunk(table, [sp], cfg.folds, cfg.beta, cfg.probe, cfg.backend, cfg.device)
             new.extend(result.rows)
             scores.update(result.test_scores)
             rows = sorted([*rows, *result.rows], key=lambda r: (r["repetition"], r["direction"]))

@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 import math
 from collections import Counter
+from collections.abc import Mapping
 from dataclasses import asdict
 from functools import partial
 from pathlib import Path
@@ -71,11 +72,7 @@ class GeoAnchoredAdaptation(pl.LightningModule):
         preview_frames: int = 4,
     ) -> None:
         super().__init__()
-        if not isinstance(backbone, BackboneConfig):
-            raise TypeError(f"backbone must be a gaft.backbone.BackboneConfig, got {type(backbone).__name__}")
-        if not isinstance(adapter, Adapter):
-            raise TypeError(f"adapter must be a gaft.adapters.base.Adapter (class_path + init_args), got "
-                            f"{type(adapter).__name__}")
+        backbone, adapter = _backbone_config(backbone), _adapter(adapter)
         for key, value, ok, expected in (
             ("beta_kl", beta_kl, beta_kl >= 0, ">= 0"),
             ("lr", lr, lr > 0, "> 0"),
@@ -86,23 +83,26 @@ class GeoAnchoredAdaptation(pl.LightningModule):
         ):
             if not ok or (isinstance(value, float) and not math.isfinite(value)):
                 raise ValueError(f"model.{key} must be {expected}, got {value!r}")
+        # The init arguments as plain config values (the adapter as class_path + init_args): a checkpoint then
+        # rebuilds this module with load_from_checkpoint, and LightningCLI reads them back as a model config.
+        self.save_hyperparameters({
+            "backbone": asdict(backbone), "adapter": adapter.class_spec(), "beta_kl": float(beta_kl), "lr": float(lr),
+            "weight_decay": float(weight_decay), "warmup_frac": float(warmup_frac), "min_lr_frac": float(min_lr_frac),
+            "betas": [float(b) for b in betas], "preview_every_n_steps": int(preview_every_n_steps),
+            "preview_frames": int(preview_frames),
+        })
         self.backbone_config = backbone
         self.backbone = backbone.build()
         self.adapter = adapter.inject(self.backbone)
+        self.adapter_spec = adapter.config()
         self.beta_kl, self.lr, self.weight_decay = float(beta_kl), float(lr), float(weight_decay)
         self.warmup_frac, self.min_lr_frac, self.betas = float(warmup_frac), float(min_lr_frac), tuple(betas)
         self.preview_every_n_steps, self.preview_frames = int(preview_every_n_steps), int(preview_frames)
+        self.strict_loading = False  # checkpoints hold the adapter only: the frozen backbone comes from its config
         self._weights_sha256: str | None = None
         self._preview: dict[str, Any] | None = None
         self._excluded: Counter[str] = Counter()
         self._seen = 0
-        # recorded as plain values: the adapter object references the backbone and must not be pickled
-        self.save_hyperparameters({
-            "backbone": asdict(backbone), "adapter": adapter.config(), "adapter_parameters": adapter.num_parameters(),
-            "beta_kl": self.beta_kl, "lr": self.lr, "weight_decay": self.weight_decay, "warmup_frac": self.warmup_frac,
-            "min_lr_frac": self.min_lr_frac, "betas": list(self.betas),
-            "preview_every_n_steps": self.preview_every_n_steps, "preview_frames": self.preview_frames,
-        })
 
     # identity ---------------------------------------------------------------------------------
     @property
@@ -202,7 +202,7 @@ class GeoAnchoredAdaptation(pl.LightningModule):
             raise ValueError(f"data.size ({size}) differs from model.backbone.img_size ({self.backbone.img_size}); "
                              "set them equal")
         frozen = sum(p.numel() for p in self.backbone.parameters() if not p.requires_grad)
-        rank_zero_info(f"Stage 1: {self.hparams['adapter'].get('name') or self.hparams['adapter'].get('class_path')} "
+        rank_zero_info(f"Stage 1: {self.adapter_spec.get('name') or self.adapter_spec.get('class_path')} "
                        f"with {self.adapter.num_parameters():,} trainable parameters on {self.backbone_config.name} "
                        f"({frozen:,} frozen); beta_kl={self.beta_kl:g}, lr={self.lr:g}")
 
@@ -213,7 +213,7 @@ class GeoAnchoredAdaptation(pl.LightningModule):
         checkpoint["state_dict"] = {k: v for k, v in checkpoint["state_dict"].items()
                                     if k.removeprefix("backbone.") in own}
         checkpoint["gaft"] = {"backbone": backbone_record(self.backbone_config, self.weights_sha256),
-                              "adapter": self.hparams["adapter"]}
+                              "adapter": self.adapter_spec, "adapter_parameters": int(self.adapter.num_parameters())}
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         saved = checkpoint.get("gaft")
@@ -222,13 +222,12 @@ class GeoAnchoredAdaptation(pl.LightningModule):
         from gaft.adapters.io import check_adapter_record
 
         check_adapter_record({"backbone": saved["backbone"], "adapter": saved["adapter"]}, self.backbone_config,
-                             self.hparams["adapter"], source="checkpoint", weights_sha256=self.weights_sha256)
+                             self.adapter_spec, source="checkpoint", weights_sha256=self.weights_sha256)
         own = {f"backbone.{name}" for name, _ in self.adapter.named_parameters()}
         keys = set(checkpoint["state_dict"])
         if keys != own:
             raise ValueError(f"checkpoint adapter parameters differ: missing {sorted(own - keys)[:5] or 'none'}, "
                              f"unexpected {sorted(keys - own)[:5] or 'none'}")
-        self.strict_loading = False  # the frozen backbone is not in the checkpoint by design
 
     def export_adapter(self, path: str | Path, **training: Any) -> Path:
         """Write the adapter alone (safetensors + JSON) for Stage 2; see :mod:`gaft.adapters.io`."""
@@ -277,6 +276,25 @@ class GeoAnchoredAdaptation(pl.LightningModule):
         finally:
             self.backbone.train(was_training)
         experiment.add_image("preview/rgb|prior|rollout", grid, global_step=self.global_step)
+
+
+def _backbone_config(value: BackboneConfig | Mapping[str, Any]) -> BackboneConfig:
+    if isinstance(value, BackboneConfig):
+        return value
+    if isinstance(value, Mapping):
+        return BackboneConfig(**value)
+    raise TypeError(f"backbone must be a gaft.backbone.BackboneConfig or its fields, got {type(value).__name__}")
+
+
+def _adapter(value: Adapter | Mapping[str, Any]) -> Adapter:
+    if isinstance(value, Adapter):
+        return value
+    if isinstance(value, Mapping):
+        from gaft.registry import ADAPTERS
+
+        return ADAPTERS.build(value)
+    raise TypeError(f"adapter must be a gaft.adapters.base.Adapter (class_path + init_args), got "
+                    f"{type(value).__name__}")
 
 
 def _colormap(maps: Tensor) -> Tensor:

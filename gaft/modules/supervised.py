@@ -1,75 +1,32 @@
-"""Supervised PEFT baselines (SPEC §10): an adapter and an affine head trained on hazard labels, per LOSO split.
+"""Supervised PEFT baselines as a LightningModule (docs/method.md §10): adapter + affine head on hazard labels.
 
-:class:`SupervisedAdaptation` is the LightningModule: a frozen backbone with one adapter, patch tokens
-pooled into one vector, an affine head (:class:`gaft.heads.probe.AffineProbe`), binary focal loss.
-Only the adapter and the head train.
-
-:class:`SupervisedBaseline` runs the whole baseline for one seed (``gaft supervised --config
-configs/baselines/<name>.yaml``). For each (repetition, direction) of the repeated-LOSO protocol it
-
-1. takes that direction's outer training set (originals and variants) from
-   :class:`gaft.evaluation.splits.LosoSplitter`, the same splits as every method;
-2. builds the backbone and a fresh adapter seeded from (seed, repetition, direction) and trains
-   :class:`SupervisedAdaptation` on it with a Lightning ``Trainer``;
-3. saves the adapter (:func:`gaft.adapters.io.save_adapter`), freezes it and extracts features of every
-   frame with :class:`gaft.modules.features.HazardFeatureExtractor` (so the feature cache applies);
-4. evaluates that one direction with :func:`gaft.evaluation.protocol.run_protocol` on its own features
-   (``features_for``): a new probe, the inner-CV threshold, the same result files as GAFT.
-
-The head trained in step 2 is discarded: the baseline is judged, like GAFT, by a probe on frozen features.
-A rerun skips pairs already in ``results.csv`` and reuses a saved adapter trained with the same settings.
-``retrain_every_repetition: false`` trains once per direction, on repetition 0, and reuses that adapter
-for every repetition; the test normals of later repetitions were then seen in training, which the
-summary's notes and the log say.
-
-Output (``out_dir``, default ``runs/baselines/{method}/run{run}``): ``protocol.json``, ``results.csv``,
-``summary.json``, ``tensorboard/`` of the protocol, and ``models/rep{R:03d}_dir{D}/`` per trained pair
-(``adapter.safetensors`` + ``adapter.json``, ``features_<pooling>.npz``, the training's TensorBoard log).
+:class:`SupervisedAdaptation` is a frozen backbone with one adapter, patch tokens pooled into one vector,
+an affine head (:class:`gaft.heads.probe.AffineProbe`) and binary focal loss; only the adapter and the
+head train. Training it once per LOSO split, and evaluating its features like GAFT's, is the pipeline's
+(:mod:`gaft.pipelines.supervised`, ``gaft supervised``).
 """
 
 from __future__ import annotations
 
-import inspect
-import json
-import logging
 import math
-from dataclasses import asdict, dataclass, replace
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass
 from functools import partial
 from pathlib import Path
 from typing import Any
 
 import lightning.pytorch as pl
-import numpy as np
 import torch
-from lightning.pytorch.utilities import rank_zero_info
 from torch import Tensor
 from torch.optim.lr_scheduler import LambdaLR
-from torch.utils.data import DataLoader, Dataset
 
 from gaft.adapters.base import Adapter
-from gaft.adapters.io import read_adapter_record, save_adapter
+from gaft.adapters.io import save_adapter
 from gaft.backbone import BackboneConfig, attention_rollout
-from gaft.data.hazard_datamodule import HazardDataModule, HazardDataset
-from gaft.evaluation.features import FeatureTable, load_features
-from gaft.evaluation.splits import LosoSplitter, Split
 from gaft.heads.focal import focal_loss
 from gaft.heads.pooling import POOLING_MODES, pool_features
 from gaft.heads.probe import AffineProbe
-from gaft.modules.features import HazardFeatureExtractor, ProtocolConfig
 from gaft.modules.losses import warmup_cosine
-from gaft.modules.precision import effective_precision
-
-log = logging.getLogger(__name__)
-
-LEAKAGE_CAVEAT = (
-    "retrain_every_repetition: false: each direction's adapter was trained once, on repetition 0's outer "
-    "training set, and reused for every repetition; test normals of later repetitions were seen in training, "
-    "so their LOSO scores are optimistic (SPEC §10)"
-)
-# Trainer arguments the runner sets itself, per (repetition, direction)
-RESERVED_TRAINER_KEYS = ("logger", "callbacks", "default_root_dir", "enable_checkpointing")
-# Trainer arguments that do not change what is trained, so a resumed run may change them
-COSMETIC_TRAINER_KEYS = ("accelerator", "enable_progress_bar", "enable_model_summary", "log_every_n_steps")
 
 
 class SupervisedAdaptation(pl.LightningModule):
@@ -104,10 +61,23 @@ class SupervisedAdaptation(pl.LightningModule):
         gamma: float = 2.0,
     ) -> None:
         super().__init__()
+        if isinstance(backbone, Mapping):
+            backbone = BackboneConfig(**backbone)
+        if isinstance(adapter, Mapping):
+            from gaft.registry import ADAPTERS
+
+            adapter = ADAPTERS.build(adapter)
         if not isinstance(adapter, Adapter):
             raise TypeError(f"adapter must be a gaft.adapters.base.Adapter, got {type(adapter).__name__}")
         SupervisedTraining(pooling, lr, weight_decay, head_weight_decay, warmup_frac, min_lr_frac, tuple(betas),
                            alpha, gamma)  # validates
+        # the init arguments as plain config values, so load_from_checkpoint can rebuild the module
+        self.save_hyperparameters({
+            "backbone": asdict(backbone), "adapter": adapter.class_spec(), "pooling": pooling, "lr": float(lr),
+            "weight_decay": float(weight_decay), "head_weight_decay": float(head_weight_decay),
+            "warmup_frac": float(warmup_frac), "min_lr_frac": float(min_lr_frac), "betas": [float(b) for b in betas],
+            "alpha": float(alpha), "gamma": float(gamma),
+        })
         self.backbone_config = backbone
         self.backbone = backbone.build()
         self.adapter = adapter.inject(self.backbone)
@@ -116,12 +86,6 @@ class SupervisedAdaptation(pl.LightningModule):
         self.lr, self.weight_decay, self.head_weight_decay = float(lr), float(weight_decay), float(head_weight_decay)
         self.warmup_frac, self.min_lr_frac, self.betas = float(warmup_frac), float(min_lr_frac), tuple(betas)
         self.alpha, self.gamma = float(alpha), float(gamma)
-        self.save_hyperparameters({
-            "backbone": asdict(backbone), "adapter": adapter.config(), "adapter_parameters": adapter.num_parameters(),
-            "pooling": pooling, "lr": self.lr, "weight_decay": self.weight_decay,
-            "head_weight_decay": self.head_weight_decay, "warmup_frac": self.warmup_frac,
-            "min_lr_frac": self.min_lr_frac, "betas": list(self.betas), "alpha": self.alpha, "gamma": self.gamma,
-        })
 
     def features(self, images: Tensor) -> Tensor:
         """Pooled features of normalised ``images`` [B, 3, S, S] → [B, D], differentiable."""
@@ -198,264 +162,5 @@ class SupervisedTraining:
                 raise ValueError(f"training.{key} must be {expected}, got {getattr(self, key)!r}")
 
 
-class LabelledRows(Dataset):
-    """Rows ``indices`` of a hazard dataset with their labels: ``image`` [3, S, S], ``label`` [] float, ``index``."""
 
-    def __init__(self, dataset: HazardDataset, indices: np.ndarray) -> None:
-        self.dataset = dataset
-        self.indices = np.asarray(indices, dtype=np.int64)
-        self.labels = torch.as_tensor(dataset.rows.label[self.indices], dtype=torch.float32)
-
-    def __len__(self) -> int:
-        return len(self.indices)
-
-    def __getitem__(self, item: int) -> dict[str, Tensor]:
-        out = self.dataset[int(self.indices[item])]
-        out["label"] = self.labels[item]
-        return out
-
-
-def pair_seed(seed: int, repetition: int, direction: int) -> int:
-    """Seed of the adapter init and data order of one (seed, repetition, direction), from a SeedSequence."""
-    return int(np.random.SeedSequence([int(seed), int(repetition), int(direction)]).generate_state(1)[0])
-
-
-def _with_precision(trainer: dict[str, Any], announce: bool = True) -> dict[str, Any]:
-    precision = effective_precision(trainer.get("precision"), trainer.get("accelerator", "auto"), announce)
-    return {**trainer, "precision": precision} if "precision" in trainer else trainer
-
-
-class SupervisedBaseline:
-    """One seed of a supervised PEFT baseline through the repeated-LOSO protocol (see the module docstring).
-
-    Args:
-        method: method name in the outputs (``sup_lora_qkv``, ``sup_lora_qkv_mlp``, ``vpt_deep``, ``adaptformer``).
-        backbone: the ViT (``--backbone.weights FILE`` for DINOv2's weights).
-        adapter: the adapter to train (a template: every pair gets a fresh one with these arguments).
-        data: the hazard set (originals and variants); its ``batch_size`` and ``num_workers`` serve training
-            and extraction.
-        training: optimiser, loss and head settings of :class:`SupervisedAdaptation`.
-        trainer: Lightning ``Trainer`` arguments of each pair's training (``max_epochs``, ``precision``, ...);
-            the runner sets ``logger``, ``callbacks``, ``default_root_dir`` and ``enable_checkpointing``.
-        protocol: the Stage 2 protocol (its ``seed`` fixes the splits, shared with every method).
-        pooling: pooling of the features the protocol evaluates.
-        retrain_every_repetition: train per (repetition, direction); ``false`` trains once per direction on
-            repetition 0 (cheaper, and leaky: see the module docstring).
-        seed: run index: seeds adapter init and data order, names the run for pairing.
-        out_dir: output folder; may use ``{method}`` and ``{run}`` (the seed).
-        cache_dir: feature cache folder (:mod:`gaft.evaluation.cache`); ``None`` extracts every time.
-        tensorboard: write each pair's training curve under its ``models/`` folder.
-    """
-
-    def __init__(
-        self,
-        method: str,
-        backbone: BackboneConfig,
-        adapter: Adapter,
-        data: HazardDataModule,
-        training: SupervisedTraining | None = None,
-        trainer: dict[str, Any] | None = None,
-        protocol: ProtocolConfig | None = None,
-        pooling: str = "rollout",
-        retrain_every_repetition: bool = True,
-        seed: int = 0,
-        out_dir: str = "runs/baselines/{method}/run{run}",
-        cache_dir: str | None = None,
-        tensorboard: bool = True,
-    ) -> None:
-        if not method or not isinstance(method, str):
-            raise ValueError(f"method must be a non-empty name, got {method!r}")
-        if not isinstance(adapter, Adapter):
-            raise TypeError(f"adapter must be a gaft.adapters.base.Adapter (class_path + init_args), "
-                            f"got {type(adapter).__name__}")
-        if not isinstance(data, HazardDataModule):
-            raise TypeError(f"data must be a gaft.data.hazard_datamodule.HazardDataModule, got {type(data).__name__}")
-        if pooling not in POOLING_MODES:
-            raise ValueError(f"pooling must be one of {', '.join(POOLING_MODES)}, got {pooling!r}")
-        if data.size != backbone.img_size:
-            raise ValueError(f"data.size {data.size} differs from backbone.img_size {backbone.img_size}; "
-                             "set both to the same value")
-        if isinstance(seed, bool) or int(seed) != seed or seed < 0:
-            raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
-        self.method, self.backbone, self.data = method, backbone, data
-        self.adapter_spec = adapter.config()  # the template is never injected
-        self.training = training or SupervisedTraining()
-        self.trainer_args = self._check_trainer(dict(trainer or {}))
-        self.protocol = ProtocolConfig.coerce(protocol)
-        self.pooling = pooling
-        self.retrain_every_repetition = bool(retrain_every_repetition)
-        self.seed = int(seed)
-        self.out_dir = Path(out_dir.format(method=method, run=self.seed))
-        self.cache_dir = cache_dir
-        self.tensorboard = bool(tensorboard)
-        self.adapter_params = self._count_adapter_parameters()
-        self.trained_pairs: list[tuple[int, int]] = []  # (repetition, direction) trained by this object
-        self._weights_sha256: str | None = None
-
-    # settings -------------------------------------------------------------------------------------
-    @staticmethod
-    def _check_trainer(args: dict[str, Any]) -> dict[str, Any]:
-        known = set(inspect.signature(pl.Trainer.__init__).parameters) - {"self"}
-        unknown = sorted(set(args) - known)
-        if unknown:
-            raise ValueError(f"trainer: unknown Lightning Trainer argument(s) {unknown}")
-        reserved = sorted(set(args) & set(RESERVED_TRAINER_KEYS))
-        if reserved:
-            raise ValueError(f"trainer: {reserved} are set by the supervised runner for each (repetition, "
-                             "direction); remove them (use tensorboard: false to turn the logs off)")
-        if args.get("devices", 1) not in (1, "1"):
-            raise ValueError(f"trainer.devices must be 1, got {args['devices']!r}: the runner trains one model per "
-                             "(repetition, direction) in one process; run several seeds in parallel instead")
-        return {"devices": 1, **args}
-
-    def _count_adapter_parameters(self) -> int:
-        from gaft.registry import ADAPTERS
-
-        shapes = replace(self.backbone, weights=None).build(device="meta")  # no values, no weights file read
-        return int(ADAPTERS.build(self.adapter_spec).inject(shapes).num_parameters())
-
-    @property
-    def weights_sha256(self) -> str:
-        if self._weights_sha256 is None:
-            self._weights_sha256 = self.backbone.weights_hash()
-        return self._weights_sha256
-
-    def settings(self) -> dict[str, Any]:
-        """What the trained adapters depend on; a resumed run must match (recorded in ``protocol.json``)."""
-        data = self.data
-        return json.loads(json.dumps({
-            "backbone": {**asdict(self.backbone), "weights": None, "weights_sha256": self.weights_sha256},
-            "adapter": self.adapter_spec,
-            "training": asdict(self.training),
-            "trainer": {k: v for k, v in _with_precision(self.trainer_args, announce=False).items()
-                        if k not in COSMETIC_TRAINER_KEYS},
-            "batch_size": int(data.batch_size),
-            "data": {"variants": int(data.variants), "augment_seed": int(data.augment_seed), "size": int(data.size),
-                     "crop": int(data.crop)},
-            "pooling": self.pooling,
-            "retrain_every_repetition": self.retrain_every_repetition,
-            "seed": self.seed,
-        }, default=str))
-
-    def pair_dir(self, repetition: int, direction: int) -> Path:
-        return self.out_dir / "models" / f"rep{repetition:03d}_dir{direction}"
-
-    # one pair -------------------------------------------------------------------------------------
-    def train_pair(self, split: Split, settings: dict[str, Any]) -> Path:
-        """Train (or reuse) the adapter of one split; returns its ``adapter.safetensors``."""
-        from gaft.registry import ADAPTERS
-
-        folder = self.pair_dir(split.repetition, split.direction)
-        path = folder / "adapter.safetensors"
-        if path.is_file():
-            saved = read_adapter_record(path).get("training", {})
-            if saved.get("settings") == settings and saved.get("split_id") == split.split_id:
-                rank_zero_info(f"{path}: trained adapter found, reused")
-                return path
-            raise ValueError(f"{path} was trained with other settings or on another split (split "
-                             f"{saved.get('split_id')!r}, expected {split.split_id!r}); use another out_dir or delete "
-                             f"{folder}")
-        s = pair_seed(self.seed, split.repetition, split.direction)
-        pl.seed_everything(s, workers=True, verbose=False)
-        module = SupervisedAdaptation(self.backbone, ADAPTERS.build(self.adapter_spec), **asdict(self.training))
-        self.data.setup("test")
-        dataset = self.data.dataset
-        rows = LabelledRows(HazardDataset(dataset.manifest, dataset.rows, dataset.augment_seed,
-                                          dataset.augment_config, dataset.size, dataset.crop), split.train)
-        loader = DataLoader(rows, batch_size=self.data.batch_size, shuffle=True, num_workers=self.data.num_workers,
-                            generator=torch.Generator().manual_seed(s), pin_memory=torch.cuda.is_available())
-        logger: Any = False
-        if self.tensorboard:
-            from lightning.pytorch.loggers import TensorBoardLogger
-
-            logger = TensorBoardLogger(save_dir=str(folder), name="tensorboard", version="", default_hp_metric=False)
-        trainer = pl.Trainer(**_with_precision(self.trainer_args), logger=logger, enable_checkpointing=False,
-                             default_root_dir=str(folder))
-        trainer.fit(module, train_dataloaders=loader)
-        loss = trainer.callback_metrics.get("train/loss_epoch")
-        module.export_adapter(
-            path, weights_sha256=self.weights_sha256, settings=settings, seed=self.seed,
-            repetition=split.repetition, direction=split.direction, heldout=split.heldout, split_id=split.split_id,
-            pair_seed=s, train_rows=len(split.train), final_train_loss=None if loss is None else float(loss),
-        )
-        self.trained_pairs.append((split.repetition, split.direction))
-        return path
-
-    def extract_pair(self, adapter_file: Path) -> FeatureTable:
-        """Features of every hazard row with the adapted, frozen backbone (cached when ``cache_dir`` is set)."""
-        folder = adapter_file.parent
-        extractor = HazardFeatureExtractor(backbone=self.backbone, adapter=str(adapter_file), pooling=[self.pooling],
-                                           method=self.method, run=self.seed, out_dir=str(folder),
-                                           cache_dir=self.cache_dir)
-        accelerator = self.trainer_args.get("accelerator", "auto")
-        trainer = pl.Trainer(accelerator=accelerator, devices=1, precision="32-true", logger=False,
-                             enable_checkpointing=False, default_root_dir=str(folder),
-                             enable_progress_bar=self.trainer_args.get("enable_progress_bar", True),
-                             enable_model_summary=False)
-        trainer.predict(extractor, datamodule=self.data, return_predictions=False)
-        return load_features(folder / f"features_{self.pooling}.npz")
-
-    # the run --------------------------------------------------------------------------------------
-    def frames(self) -> FeatureTable:
-        """The hazard set's rows (no features): what the protocol splits."""
-        self.data.setup("test")
-        rows = self.data.rows
-        notes = [] if self.retrain_every_repetition else [LEAKAGE_CAVEAT]
-        return FeatureTable(
-            features=np.zeros((len(rows), 0), dtype=np.float32), label=rows.label, scenario=rows.scenario,
-            source=rows.source, is_augmented=rows.is_augmented, frame_id=rows.frame_id, sequence=rows.sequence,
-            meta={"method": self.method, "run": self.seed, "adapter_params": self.adapter_params,
-                  "pooling": self.pooling, "notes": notes},
-            origin=f"hazard set {self.data.root}",
-        )
-
-    def run(self) -> dict[str, Any]:
-        """Train, extract and evaluate every missing (repetition, direction); returns the summary."""
-        from gaft.evaluation.protocol import run_protocol
-
-        frames = self.frames()
-        cfg = self.protocol
-        splitter = LosoSplitter(frames, seed=cfg.seed, folds=cfg.folds, normal_split_by=cfg.normal_split_by)
-        settings = self.settings()
-        if not self.retrain_every_repetition:
-            log.warning("%s (%s, seed %d)", LEAKAGE_CAVEAT, self.method, self.seed)
-        total = cfg.repetitions * splitter.k
-        memo: dict[tuple[int, int], FeatureTable] = {}
-
-        def features_for(repetition: int, direction: int) -> FeatureTable:
-            trained_on = repetition if self.retrain_every_repetition else 0
-            key = (trained_on, direction)
-            if key not in memo:
-                step = repetition * splitter.k + direction + 1
-                rank_zero_info(f"{self.method} seed {self.seed}: [{step}/{total}] repetition {repetition}, held-out "
-                               f"{splitter.scenarios[direction]!r}" + ("" if trained_on == repetition else
-                                                                       " (adapter of repetition 0)"))
-                adapter_file = self.train_pair(splitter.split(trained_on, direction), settings)
-                if self.retrain_every_repetition:
-                    memo.clear()  # each table serves one pair
-                memo[key] = self.extract_pair(adapter_file)
-            return memo[key]
-
-        return run_protocol(
-            frames, self.out_dir, repetitions=cfg.repetitions, seed=cfg.seed, folds=cfg.folds, beta=cfg.beta,
-            probe=cfg.probe, normal_split_by=cfg.normal_split_by, method=self.method, run=self.seed,
-            adapter_params=self.adapter_params, chunk=cfg.chunk, progress=False, tensorboard=cfg.tensorboard,
-            features_for=features_for, method_settings=settings,
-            extra_summary={
-                "retrain_every_repetition": self.retrain_every_repetition,
-                "adapter": self.adapter_spec,
-                "training": asdict(self.training),
-                "backbone": {"name": self.backbone.name, "weights_sha256": self.weights_sha256},
-                "models_dir": "models",
-            },
-        )
-
-
-__all__ = [
-    "LEAKAGE_CAVEAT",
-    "LabelledRows",
-    "SupervisedAdaptation",
-    "SupervisedBaseline",
-    "SupervisedTraining",
-    "pair_seed",
-]
+__all__ = ["SupervisedAdaptation", "SupervisedTraining"]

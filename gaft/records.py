@@ -1,0 +1,41 @@
+"""Comparing two records (nested JSON-like mappings) key by key.
+
+Every place that refuses to mix work made with other settings (a prior folder, an adapter file, a
+checkpoint, an evaluation folder, a study folder) compares what was recorded with what is asked for
+here, so that every refusal names the differing keys the same way: ``key: recorded X, requested Y``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+MISSING = "<not set>"
+
+
+def flatten(value: Any, prefix: str = "") -> dict[str, Any]:
+    """``{"a": {"b": 1}}`` → ``{"a.b": 1}``; tuples become lists, so a record read back from JSON compares equal."""
+    if isinstance(value, Mapping):
+        if not value and prefix:
+            return {prefix[:-1]: {}}
+        out: dict[str, Any] = {}
+        for key, item in value.items():
+            out.update(flatten(item, f"{prefix}{key}."))
+        return out
+    if isinstance(value, tuple):
+        value = list(value)
+    return {prefix[:-1]: value} if prefix else {"": value}
+
+
+def differing_keys(recorded: Mapping[str, Any], requested: Mapping[str, Any]) -> list[str]:
+    """Dotted keys whose values differ (a key missing on one side counts), sorted."""
+    a, b = flatten(recorded), flatten(requested)
+    return sorted(k for k in set(a) | set(b) if a.get(k, MISSING) != b.get(k, MISSING))
+
+
+def differences(recorded: Mapping[str, Any], requested: Mapping[str, Any], recorded_as: str = "recorded",
+                requested_as: str = "requested") -> list[str]:
+    """One line per differing dotted key: ``key: recorded X, requested Y`` (the words are configurable)."""
+    a, b = flatten(recorded), flatten(requested)
+    return [f"{key}: {recorded_as} {a.get(key, MISSING)!r}, {requested_as} {b.get(key, MISSING)!r}"
+            for key in differing_keys(recorded, requested)]
