@@ -89,6 +89,7 @@ def test_hf_directory_prefix_eps_and_pos_embed_resize(tmp_path):
     model = gaft_from(tmp_path)
     assert model.norm.eps == 1e-2 and model.blocks[1].norm2.eps == 1e-2
     assert model.pos_embed.shape == (1, 257, 32)
+    assert (model.pos_embed_interpolation, model.pos_embed_antialias) == ("size", False)  # as Dinov2Embeddings
     assert_parity(model, hf, torch.randn(2, 3, 224, 224))
 
 
@@ -133,8 +134,12 @@ def test_release_pos_embed_from_37x37_grid(tmp_path):
     model = gaft_from(tmp_path / "w.pth")
     assert model.pos_embed.shape == (1, 257, 32)
     assert torch.equal(model.pos_embed[:, 0], big[:, 0])
-    torch.testing.assert_close(model.pos_embed.detach(), resize_pos_embed(big, (16, 16)))
+    # Meta's plain checkpoints are resized by the release's own offset rule
+    assert (model.pos_embed_interpolation, model.pos_embed_antialias) == ("release", False)
+    torch.testing.assert_close(model.pos_embed.detach(), resize_pos_embed(big, (16, 16), interpolation="release"))
     assert torch.equal(convert_state_dict(sd, grid_size=(16, 16))["pos_embed"], model.pos_embed.detach())
+    by_size = gaft_from(tmp_path / "w.pth", pos_embed_interpolation="size")
+    torch.testing.assert_close(by_size.pos_embed.detach(), resize_pos_embed(big, (16, 16)))
 
 
 def test_missing_file_names_path(tmp_path):

@@ -2,13 +2,18 @@
 
 Submodule names follow the original DINOv2 release (``cls_token``, ``pos_embed``, ``mask_token``,
 ``patch_embed.proj``, ``blocks.N.{norm1,attn.qkv,attn.proj,ls1.gamma,norm2,mlp.fc1,mlp.fc2,ls2.gamma}``,
-``norm``), so a release state dict loads without renaming. The forward runs fused attention
-(``F.scaled_dot_product_attention``) unless the per-block attention probabilities are asked for, in
-which case each block computes its softmax once, uses it for the output and returns its head mean.
+``norm``; ``register_tokens`` in register models), so a release state dict loads without renaming. The
+forward runs fused attention (``F.scaled_dot_product_attention``) unless the per-block attention
+probabilities are asked for, in which case each block computes its softmax once, uses it for the output
+and returns its head mean.
 
 VPT-style prompts enter through one hook: an optional ``prompt_provider`` module called before every
 block ``l`` as ``prompt_provider(l, tokens [B, N, D]) -> [B, n, D] | None``. Its tokens replace the
 previous block's prompt tokens right after CLS; ``None`` means no prompts in that block.
+
+Register models (``dinov2_vits14_reg``: 4 registers) put their register tokens right after CLS, as the
+release does; they take no position embedding. The token order is CLS, prompts, registers, patches, and
+every token before the first patch counts in ``num_prefix_tokens``.
 """
 
 from __future__ import annotations
@@ -30,7 +35,8 @@ class BackboneOutput:
         patches: final-normed patch tokens, ``[B, P, D]`` in row-major grid order.
         attentions: per block, the head-averaged softmax attention ``[B, N, N]`` (differentiable),
             or ``None`` when the forward ran without ``return_attention``.
-        num_prefix_tokens: tokens before the first patch (1 CLS + prompt tokens of the last block).
+        num_prefix_tokens: tokens before the first patch (1 CLS + prompt tokens of the last block +
+            register tokens).
     """
 
     cls: Tensor
@@ -39,12 +45,36 @@ class BackboneOutput:
     num_prefix_tokens: int
 
 
-def resize_pos_embed(pos_embed: Tensor, grid: tuple[int, int], source_grid: tuple[int, int] | None = None) -> Tensor:
+POS_EMBED_INTERPOLATIONS = ("release", "size")
+RELEASE_INTERPOLATE_OFFSET = 0.1  # DINOv2's ``interpolate_offset`` (plain models of the release)
+
+
+def resize_pos_embed(
+    pos_embed: Tensor,
+    grid: tuple[int, int],
+    source_grid: tuple[int, int] | None = None,
+    *,
+    interpolation: str = "size",
+    antialias: bool = False,
+) -> Tensor:
     """Resize a position embedding ``[1, 1 + h*w, D]`` from ``source_grid`` to ``grid`` (bicubic).
 
     ``source_grid`` defaults to the square grid implied by the entry count. The CLS entry is kept as it
     is. Interpolation runs in float32 because bicubic resampling in half precision shifts the embeddings.
+
+    Args:
+        interpolation: how the sampling positions are set:
+            ``size``: ``F.interpolate(size=grid)``, source row ``(i + 0.5)·h0/h − 0.5`` (transformers, timm);
+            ``release``: the DINOv2 release's rule for its plain models,
+            ``F.interpolate(scale_factor=((h + 0.1)/h0, (w + 0.1)/w0))``: the output size is still ``grid``
+            but the sampling uses the offset scale, source row ``(i + 0.5)·h0/(h + 0.1) − 0.5``.
+        antialias: ``F.interpolate``'s antialias (timm and the release's register models use it).
     """
+    if interpolation not in POS_EMBED_INTERPOLATIONS:
+        raise ValueError(
+            f"unknown position-embedding interpolation {interpolation!r}; expected one of "
+            f"{', '.join(POS_EMBED_INTERPOLATIONS)}"
+        )
     prefix, patch = pos_embed[:, :1], pos_embed[:, 1:]
     count, dim = patch.shape[1], patch.shape[2]
     if source_grid is None:
@@ -55,8 +85,14 @@ def resize_pos_embed(pos_embed: Tensor, grid: tuple[int, int], source_grid: tupl
     grid = (int(grid[0]), int(grid[1]))
     if tuple(source_grid) == grid:
         return pos_embed
-    patch = patch.reshape(1, *source_grid, dim).permute(0, 3, 1, 2)  # [1, D, h, w]
-    patch = F.interpolate(patch.float(), size=grid, mode="bicubic", align_corners=False)
+    patch = patch.reshape(1, *source_grid, dim).permute(0, 3, 1, 2).float()  # [1, D, h0, w0]
+    if interpolation == "release":
+        scale = tuple((g + RELEASE_INTERPOLATE_OFFSET) / s for g, s in zip(grid, source_grid))
+        patch = F.interpolate(patch, scale_factor=scale, mode="bicubic", align_corners=False, antialias=antialias)
+        if tuple(patch.shape[-2:]) != grid:  # floor(s·(g + 0.1)/s) = g unless rounding goes badly wrong
+            raise RuntimeError(f"release interpolation gave grid {tuple(patch.shape[-2:])}, expected {grid}")
+    else:
+        patch = F.interpolate(patch, size=grid, mode="bicubic", align_corners=False, antialias=antialias)
     patch = patch.to(pos_embed.dtype).permute(0, 2, 3, 1).reshape(1, grid[0] * grid[1], dim)
     return torch.cat([prefix, patch], dim=1)
 
@@ -143,13 +179,16 @@ class Block(nn.Module):
 
 
 class VisionTransformer(nn.Module):
-    """DINOv2 ViT (no register tokens). Defaults are ViT-S/14 at 224 px (16×16 patches, 257 tokens).
+    """DINOv2 ViT, optionally with register tokens. Defaults are ViT-S/14 at 224 px (16×16 patches, 257 tokens).
 
     Args:
         img_size: working input size; the position embedding is stored for this grid.
         patch_size, embed_dim, depth, num_heads, mlp_ratio: architecture.
         layerscale_init: initial LayerScale value (DINOv2 trains with 1e-5).
         eps: LayerNorm epsilon.
+        num_register_tokens: register tokens after CLS (4 in the release's ``_reg`` models).
+        pos_embed_interpolation, pos_embed_antialias: how the position grid is resized, at load time
+            (to ``img_size``) and for inputs of another size (see :func:`resize_pos_embed`).
     """
 
     def __init__(
@@ -162,20 +201,37 @@ class VisionTransformer(nn.Module):
         mlp_ratio: float = 4.0,
         layerscale_init: float = 1e-5,
         eps: float = 1e-6,
+        num_register_tokens: int = 0,
+        pos_embed_interpolation: str = "size",
+        pos_embed_antialias: bool = False,
     ) -> None:
         super().__init__()
         if img_size % patch_size:
             raise ValueError(f"img_size {img_size} is not a multiple of patch_size {patch_size}")
+        if pos_embed_interpolation not in POS_EMBED_INTERPOLATIONS:
+            raise ValueError(
+                f"unknown pos_embed_interpolation {pos_embed_interpolation!r}; expected one of "
+                f"{', '.join(POS_EMBED_INTERPOLATIONS)}"
+            )
+        if num_register_tokens < 0:
+            raise ValueError(f"num_register_tokens must be >= 0, got {num_register_tokens}")
         self.img_size = img_size
         self.patch_size = patch_size
         self.embed_dim = embed_dim
         self.depth = depth
         self.num_heads = num_heads
+        self.num_register_tokens = int(num_register_tokens)
+        self.pos_embed_interpolation = pos_embed_interpolation
+        self.pos_embed_antialias = bool(pos_embed_antialias)
         side = img_size // patch_size
         self._grid = (side, side)
 
         self.cls_token = nn.Parameter(torch.zeros(1, 1, embed_dim))
         self.pos_embed = nn.Parameter(torch.zeros(1, 1 + side * side, embed_dim))
+        # registers take no position embedding; absent (not empty) without registers, as in the release
+        self.register_tokens = (
+            nn.Parameter(torch.zeros(1, num_register_tokens, embed_dim)) if num_register_tokens else None
+        )
         self.mask_token = nn.Parameter(torch.zeros(1, embed_dim))  # unused here; kept so release weights load
         self.patch_embed = PatchEmbed(patch_size, 3, embed_dim)
         self.blocks = nn.ModuleList(
@@ -189,6 +245,8 @@ class VisionTransformer(nn.Module):
         # DINOv2's own initialisation (timm ViT style)
         nn.init.trunc_normal_(self.pos_embed, std=0.02)
         nn.init.normal_(self.cls_token, std=1e-6)
+        if self.register_tokens is not None:
+            nn.init.normal_(self.register_tokens, std=1e-6)
         for module in self.modules():
             if isinstance(module, nn.Linear):
                 nn.init.trunc_normal_(module.weight, std=0.02)
@@ -203,18 +261,35 @@ class VisionTransformer(nn.Module):
     def num_patches(self) -> int:
         return self._grid[0] * self._grid[1]
 
+    @property
+    def num_prefix_tokens(self) -> int:
+        """Tokens before the first patch without prompts: CLS + registers."""
+        return 1 + self.num_register_tokens
+
     def prepare_tokens(self, x: Tensor) -> Tensor:
-        """Images ``[B, 3, H, W]`` → CLS + patch tokens with position embedding, ``[B, 1 + P, D]``."""
+        """Images ``[B, 3, H, W]`` → CLS, registers and patch tokens, ``[B, 1 + R + P, D]``.
+
+        The position embedding is added to CLS and the patches before the registers go in (the release's
+        order), so registers carry none.
+        """
         if x.ndim != 4 or x.shape[1] != 3:
             raise ValueError(f"expected images [B, 3, H, W], got shape {tuple(x.shape)}")
         H, W = x.shape[-2:]
         if H % self.patch_size or W % self.patch_size:
             raise ValueError(f"input {H}x{W} is not a multiple of the patch size {self.patch_size}")
         grid = (H // self.patch_size, W // self.patch_size)
-        pos = self.pos_embed if grid == self._grid else resize_pos_embed(self.pos_embed, grid, self._grid)
+        pos = self.pos_embed
+        if grid != self._grid:
+            pos = resize_pos_embed(
+                pos, grid, self._grid, interpolation=self.pos_embed_interpolation, antialias=self.pos_embed_antialias
+            )
         patches = self.patch_embed(x)
         cls = self.cls_token.expand(x.shape[0], -1, -1)
-        return torch.cat([cls, patches], dim=1) + pos
+        tokens = torch.cat([cls, patches], dim=1) + pos
+        if self.register_tokens is None:
+            return tokens
+        registers = self.register_tokens.expand(x.shape[0], -1, -1)
+        return torch.cat([tokens[:, :1], registers, tokens[:, 1:]], dim=1)
 
     def forward(self, x: Tensor, return_attention: bool = False) -> BackboneOutput:
         """Run the backbone on normalised images ``x [B, 3, H, W]``.
@@ -222,7 +297,7 @@ class VisionTransformer(nn.Module):
         With ``return_attention`` every block returns its head-averaged attention (for rollout);
         without it the fused attention kernel runs and nothing ``N×N`` is kept.
         """
-        tokens = self.prepare_tokens(x)  # [B, 1 + P, D]
+        tokens = self.prepare_tokens(x)  # [B, 1 + R + P, D]
         num_prompts = 0
         attentions: list[Tensor] | None = [] if return_attention else None
         for index, block in enumerate(self.blocks):
@@ -236,7 +311,7 @@ class VisionTransformer(nn.Module):
             if attentions is not None:
                 attentions.append(attn)
         tokens = self.norm(tokens)
-        prefix = 1 + num_prompts
+        prefix = 1 + num_prompts + self.num_register_tokens
         return BackboneOutput(
             cls=tokens[:, 0], patches=tokens[:, prefix:], attentions=attentions, num_prefix_tokens=prefix
         )

@@ -3,12 +3,19 @@
 Key mapping lives in one pure function, :func:`convert_state_dict` (timm's ``checkpoint_filter_fn``
 idea). Accepted layouts:
 
-- ``dinov2``: the original release (``dinov2_vits14_pretrain.pth``): gaft's own names;
-- ``timm``: ``vit_small_patch14_dinov2``: the same names without ``mask_token``;
-- ``hf``: Hugging Face ``Dinov2Model`` (``embeddings.*``, ``encoder.layer.N.*``, ``layernorm.*``, with
-  an optional ``dinov2.`` prefix), with either attention naming: ``attention.attention.{query,key,value}``
-  + ``attention.output.dense`` (released checkpoints, transformers < 5) or ``attention.{q,k,v}_proj`` +
+- ``dinov2``: the original release (``dinov2_vits14_pretrain.pth``, ``dinov2_vits14_reg4_pretrain.pth``):
+  gaft's own names (``register_tokens [1, R, D]`` in register models);
+- ``timm``: ``vit_small_patch14_dinov2``: the same names without ``mask_token``; register models
+  (``vit_small_patch14_reg4_dinov2``) hold ``reg_token`` and, being ``no_embed_class``, a position
+  embedding without the CLS entry (timm folded it into ``cls_token``);
+- ``hf``: Hugging Face ``Dinov2Model`` / ``Dinov2WithRegistersModel`` (``embeddings.*``,
+  ``encoder.layer.N.*``, ``layernorm.*``, with an optional ``dinov2.`` / ``dinov2_with_registers.``
+  prefix), with either attention naming: ``attention.attention.{query,key,value}`` +
+  ``attention.output.dense`` (released checkpoints, transformers < 5) or ``attention.{q,k,v}_proj`` +
   ``attention.o_proj`` (transformers 5).
+
+Each layout's own code resizes the 37×37 position grid its own way; :func:`pos_embed_rule` names that
+way and is the default at load time (see :func:`gaft.backbone.vit.resize_pos_embed`).
 
 Files: ``.pth``/``.pt``/``.bin`` (``torch.load(weights_only=True)``, ``state_dict``/``model`` wrappers
 unwrapped), ``.safetensors``, or a Hugging Face directory (``config.json`` + ``model.safetensors`` or
@@ -18,6 +25,7 @@ unwrapped), ``.safetensors``, or a Hugging Face directory (``config.json`` + ``m
 from __future__ import annotations
 
 import json
+import math
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -29,6 +37,22 @@ from torch import Tensor, nn
 from gaft.backbone.vit import resize_pos_embed
 
 FORMATS = ("dinov2", "timm", "hf")
+
+# (layout, has registers) → (interpolation, antialias): how that layout's own code resizes the grid
+_POS_EMBED_RULES: dict[tuple[str, bool], tuple[str, bool]] = {
+    # torch hub dinov2_vit*14: interpolate_offset=0.1, interpolate_antialias=False
+    ("dinov2", False): ("release", False),
+    # torch hub dinov2_vit*14_reg: interpolate_offset=0.0 (interpolate by size), interpolate_antialias=True
+    ("dinov2", True): ("size", True),
+    # timm resample_abs_pos_embed (load time and dynamic_img_size): bicubic by size, antialias=True
+    ("timm", False): ("size", True),
+    ("timm", True): ("size", True),
+    # transformers Dinov2Embeddings / Dinov2WithRegistersEmbeddings.interpolate_pos_encoding
+    ("hf", False): ("size", False),
+    ("hf", True): ("size", True),
+}
+# where each layout keeps its register tokens [1, R, D] (after prefix stripping)
+_REGISTER_KEYS = ("register_tokens", "reg_token", "embeddings.register_tokens")
 
 
 class WeightsFormatError(ValueError):
@@ -49,6 +73,7 @@ class WeightsFile:
 _HF_RENAMES: list[tuple[re.Pattern, str]] = [
     (re.compile(r"^embeddings\.cls_token$"), "cls_token"),
     (re.compile(r"^embeddings\.mask_token$"), "mask_token"),
+    (re.compile(r"^embeddings\.register_tokens$"), "register_tokens"),
     (re.compile(r"^embeddings\.position_embeddings$"), "pos_embed"),
     (re.compile(r"^embeddings\.patch_embeddings\.projection\.(weight|bias)$"), r"patch_embed.proj.\1"),
     (re.compile(r"^encoder\.layer\.(\d+)\.norm([12])\.(weight|bias)$"), r"blocks.\1.norm\2.\3"),
@@ -71,40 +96,87 @@ def detect_format(state_dict: Mapping[str, Tensor]) -> str | None:
     if "embeddings.patch_embeddings.projection.weight" in keys:
         return "hf"
     if "patch_embed.proj.weight" in keys:
-        return "dinov2" if "mask_token" in keys else "timm"
+        if "reg_token" in keys:
+            return "timm"
+        return "dinov2" if "mask_token" in keys or "register_tokens" in keys else "timm"
     return None
 
 
+def count_register_tokens(state_dict: Mapping[str, Tensor]) -> int:
+    """Register tokens a state dict of any accepted layout carries (0 for the plain models)."""
+    sd = _strip_prefixes(state_dict)
+    return next((int(sd[key].shape[1]) for key in _REGISTER_KEYS if key in sd and sd[key].ndim == 3), 0)
+
+
+def pos_embed_rule(state_dict: Mapping[str, Tensor]) -> tuple[str, bool]:
+    """``(interpolation, antialias)`` the layout's own code resizes its position grid with.
+
+    The release's plain models use its offset rule (``release``); its register models, timm and
+    transformers interpolate by size. An unrecognised layout gets ``("size", False)``.
+    """
+    key = (detect_format(state_dict), count_register_tokens(state_dict) > 0)
+    return _POS_EMBED_RULES.get(key, ("size", False))
+
+
 def _strip_prefixes(state_dict: Mapping[str, Tensor]) -> dict[str, Tensor]:
-    """Drop a ``module.`` (DataParallel) prefix; keep only ``dinov2.*`` keys when present (heads dropped)."""
+    """Drop a ``module.`` (DataParallel) prefix; keep only the backbone's keys under a Hugging Face model
+    prefix (``dinov2.``, ``dinov2_with_registers.``) when present (heads dropped)."""
     out = dict(state_dict)
     if out and all(k.startswith("module.") for k in out):
         out = {k[len("module.") :]: v for k, v in out.items()}
-    if any(k.startswith("dinov2.") for k in out):
-        out = {k[len("dinov2.") :]: v for k, v in out.items() if k.startswith("dinov2.")}
+    for prefix in ("dinov2.", "dinov2_with_registers."):
+        if any(k.startswith(prefix) for k in out):
+            out = {k[len(prefix) :]: v for k, v in out.items() if k.startswith(prefix)}
+            break
     return out
 
 
 def convert_state_dict(
-    state_dict: Mapping[str, Tensor], grid_size: tuple[int, int] | None = None
+    state_dict: Mapping[str, Tensor],
+    grid_size: tuple[int, int] | None = None,
+    *,
+    interpolation: str | None = None,
+    antialias: bool | None = None,
 ) -> dict[str, Tensor]:
     """Convert a foreign backbone state dict to gaft's names; the one place key mapping lives.
 
     Args:
         state_dict: any accepted layout (see the module docstring).
         grid_size: working patch grid; the position embedding is resized to it (bicubic, CLS kept).
+        interpolation, antialias: the resize rule (see :func:`resize_pos_embed`); ``None`` takes the
+            layout's own (:func:`pos_embed_rule`).
 
     Returns:
         A state dict with gaft's keys. An unrecognised layout is returned unchanged, so that the
         caller's key check names what is missing and unexpected.
     """
     fmt = detect_format(state_dict)
+    default_interpolation, default_antialias = pos_embed_rule(state_dict)
     sd = _strip_prefixes(state_dict)
     if fmt == "hf":
         sd = _convert_hf(sd)
+    elif fmt == "timm":
+        sd = _convert_timm(sd)
     if grid_size is not None and "pos_embed" in sd:
-        sd["pos_embed"] = resize_pos_embed(sd["pos_embed"], grid_size)
+        sd["pos_embed"] = resize_pos_embed(
+            sd["pos_embed"],
+            grid_size,
+            interpolation=default_interpolation if interpolation is None else interpolation,
+            antialias=default_antialias if antialias is None else antialias,
+        )
     return sd
+
+
+def _convert_timm(sd: dict[str, Tensor]) -> dict[str, Tensor]:
+    out = dict(sd)
+    if "reg_token" in out:
+        out["register_tokens"] = out.pop("reg_token")
+    pos = out.get("pos_embed")
+    if pos is not None and pos.ndim == 3 and math.isqrt(pos.shape[1]) ** 2 == pos.shape[1]:
+        # no_embed_class (the register models): timm added the CLS entry to cls_token, so a zero entry
+        # gives the same sum (1 + h*w is never a square, so a square count means no CLS entry)
+        out["pos_embed"] = torch.cat([pos.new_zeros(1, 1, pos.shape[2]), pos], dim=1)
+    return out
 
 
 def _convert_hf(sd: dict[str, Tensor]) -> dict[str, Tensor]:
@@ -195,11 +267,24 @@ def _read_state_dict(path: Path) -> dict[str, Tensor]:
 def load_weights(model: nn.Module, weights: WeightsFile) -> str:
     """Convert ``weights`` and load them into ``model``; every parameter must be covered.
 
-    ``mask_token`` may be absent (timm). Returns the detected format. Raises
-    :class:`WeightsFormatError` naming the first missing and unexpected keys, or a shape mismatch.
+    ``mask_token`` may be absent (timm). The position grid is resized with the model's
+    ``pos_embed_interpolation`` / ``pos_embed_antialias`` when it has them, else with the layout's own
+    rule. Returns the detected format. Raises :class:`WeightsFormatError` naming the first missing and
+    unexpected keys, a register count that differs from the model's, or a shape mismatch.
     """
     fmt = detect_format(weights.state_dict)
-    sd = convert_state_dict(weights.state_dict, grid_size=getattr(model, "grid_size", None))
+    registers, wanted = count_register_tokens(weights.state_dict), getattr(model, "num_register_tokens", 0)
+    if registers != wanted:
+        raise WeightsFormatError(
+            f"{weights.path}: the weights carry {registers} register tokens, the backbone has {wanted}; pick a "
+            f"preset {'with' if registers else 'without'} registers (dinov2_vits14{'_reg' if registers else ''}, ...)"
+        )
+    sd = convert_state_dict(
+        weights.state_dict,
+        grid_size=getattr(model, "grid_size", None),
+        interpolation=getattr(model, "pos_embed_interpolation", None),
+        antialias=getattr(model, "pos_embed_antialias", None),
+    )
     own = model.state_dict()
     missing = [k for k in own if k not in sd and k != "mask_token"]
     unexpected = [k for k in sd if k not in own]
