@@ -57,10 +57,11 @@ def _scene(rays: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 
 def _ours():
-    from gaft.data.preprocess import Intrinsics
-    from gaft.priors import build_prior, compute_prior
+    from gaft.camera import Camera
+    from gaft.data.frame_prior import compute_prior
+    from gaft.priors import build_prior
 
-    prior, k = build_prior("proximity"), Intrinsics(FX, FY, CX, CY)
+    prior, k = build_prior("proximity"), Camera(FX, FY, CX, CY, W, H)
 
     def one(depth, frame_id):
         return compute_prior(prior, None, depth, k, frame_id)[1]
@@ -71,19 +72,20 @@ def _ours():
 def _open3d():
     import open3d as o3d
 
-    from gaft.data.preprocess import Intrinsics, preprocess
+    from gaft.camera import Camera
+    from gaft.data.preprocess import preprocess
     from gaft.priors.geometry import oriented_plane, proximity_map, signed_height
     from gaft.priors.ransac import seed_points
 
-    k = Intrinsics(FX, FY, CX, CY)
+    k = Camera(FX, FY, CX, CY, W, H)
 
     def one(depth, frame_id):
         pre = preprocess(None, depth, k)
-        points = seed_points(pre.depth, pre.intrinsics, 0.15)[:3].T.astype(np.float64)
+        points = seed_points(pre.depth, pre.camera, 0.15)[:3].T.astype(np.float64)
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
         (a, b, c, dd), _ = cloud.segment_plane(0.02, 3, 256)
         plane = oriented_plane(np.array([a, b, c]), dd)
-        height = signed_height(pre.depth, pre.intrinsics, plane)
+        height = signed_height(pre.depth, pre.camera, plane)
         return proximity_map(pre.depth, pre.depth > 0, height, epsilon=0.05, e_max=0.5, lam=0.3, d_max=5.0)
 
     return one

@@ -17,7 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from gaft.data.preprocess import Intrinsics
+from gaft.camera import Camera
 
 
 @dataclass
@@ -59,7 +59,7 @@ def camera_to_world(scene: Scene) -> np.ndarray:
     return pitched @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def render(scene: Scene, intrinsics: Intrinsics, height: int, width: int) -> Render:
+def render(scene: Scene, intrinsics: Camera, height: int, width: int) -> Render:
     k = intrinsics
     u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
     ray = np.stack([(u - k.cx) / k.fx, (v - k.cy) / k.fy, np.ones_like(u)], axis=-1)  # z = 1: t is depth
@@ -89,7 +89,7 @@ def render(scene: Scene, intrinsics: Intrinsics, height: int, width: int) -> Ren
     return Render(depth, world_z, surface, edge)
 
 
-def write_set(root: Path, frames: list[np.ndarray | tuple[np.ndarray, np.ndarray]], intrinsics: Intrinsics,
+def write_set(root: Path, frames: list[np.ndarray | tuple[np.ndarray, np.ndarray]], intrinsics: Camera,
               depth_format: str = "png", depth_scale: float = 0.0001, depth_max: float | None = None,
               sequences: list[str] | None = None, names: list[str] | None = None) -> Path:
     """Write a traversal set: rgb/NAME.png, depth/NAME.(png|npy), camera.json, manifest.csv.
@@ -126,5 +126,5 @@ def write_set(root: Path, frames: list[np.ndarray | tuple[np.ndarray, np.ndarray
     return root
 
 
-VGA = Intrinsics(fx=525.0, fy=525.0, cx=319.5, cy=239.5)  # 640x480
-NATIVE = Intrinsics(fx=200.0, fy=200.0, cx=111.5, cy=111.5)  # 224x224: preprocessing is the identity
+VGA = Camera(fx=525.0, fy=525.0, cx=319.5, cy=239.5, width=640, height=480)
+NATIVE = Camera(fx=200.0, fy=200.0, cx=111.5, cy=111.5, width=224, height=224)  # preprocessing is the identity

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 from rgbd_fixtures import NATIVE, VGA, Box, Scene, render
 
+from gaft.data.frame_prior import compute_prior
 from gaft.data.preprocess import preprocess
-from gaft.priors import build_prior, compute_prior, plane_from_pose
+from gaft.priors import build_prior, plane_from_pose
 from gaft.priors.geometry import min_positive_depth
 from gaft.registry import PRIORS
 
@@ -78,7 +79,7 @@ def test_projection_lands_on_the_same_pixel_after_preprocess():
         blob = np.exp(-((xx - ui) ** 2 + (yy - vi) ** 2) / (2 * 2.0**2))  # centred on the projection
         rgb = np.repeat((blob * 255).round().astype(np.uint8)[..., None], 3, axis=2)
         pre = preprocess(rgb, None, VGA)
-        k = pre.intrinsics
+        k = pre.camera
         expected = (k.fx * p[0] / p[2] + k.cx, k.fy * p[1] / p[2] + k.cy)
         w = pre.rgb[..., 0].astype(np.float64)
         oy, ox = np.mgrid[0:224, 0:224]

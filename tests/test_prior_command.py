@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 from rgbd_fixtures import Scene, render, write_set
 
+from gaft.camera import Camera
 from gaft.cli import main
-from gaft.data.preprocess import Intrinsics
 from gaft.priors.cache import read_prior
 
-QVGA = Intrinsics(fx=262.5, fy=262.5, cx=159.5, cy=119.5)  # 320x240: crop 240, resize to 224
+QVGA = Camera(fx=262.5, fy=262.5, cx=159.5, cy=119.5, width=320, height=240)  # crop 240, resize to 224
 
 
 @pytest.fixture(scope="module")

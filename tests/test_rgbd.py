@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 from rgbd_fixtures import write_set
 
+from gaft.camera import Camera
 from gaft.cli import main
-from gaft.data.preprocess import Intrinsics
 from gaft.data.rgbd import DatasetError, FrameError, TraversalSet, load_camera, read_depth
 
-SMALL = Intrinsics(fx=50.0, fy=50.0, cx=15.5, cy=11.5)  # 32x24 frames keep these tests instant
+SMALL = Camera(fx=50.0, fy=50.0, cx=15.5, cy=11.5, width=32, height=24)  # small frames keep these tests instant
 
 
 def small_set(tmp_path, n=2, **kw):
@@ -31,7 +31,7 @@ def test_reads_png_depth_rgb_order_and_ids(tmp_path):
     assert frame.rgb.dtype == np.uint8 and np.array_equal(frame.rgb, rgb)  # RGB, not OpenCV's BGR
     assert frame.depth.dtype == np.float32
     np.testing.assert_allclose(frame.depth, np.round(depth / 0.001) * 0.001, atol=1e-6)
-    assert frame.frame_id == "frame_0001" and frame.intrinsics == SMALL
+    assert frame.frame_id == "frame_0001" and frame.camera == SMALL
 
 
 def test_invalid_depth_becomes_zero_npy_and_depth_max(tmp_path):
@@ -50,8 +50,8 @@ def test_camera_accepts_row_major_K(tmp_path):
     path.write_text(json.dumps({"K": [[500, 0, 320], [0, 510, 240], [0, 0, 1]], "width": 640, "height": 480,
                                 "depth_scale": 0.0002}))
     cam = load_camera(path)
-    assert cam.intrinsics == Intrinsics(500.0, 510.0, 320.0, 240.0)
-    assert cam.depth_scale == 0.0002 and cam.depth_max is None
+    assert cam.camera == Camera(500.0, 510.0, 320.0, 240.0, 640, 480)
+    assert cam.depth.scale == 0.0002 and cam.depth.max is None
 
 
 @pytest.mark.parametrize("change, key", [({"fy": None}, "'fy'"), ({"fx": 0.0}, "fx"), ({"fx": -3}, "fx"),
@@ -114,7 +114,7 @@ def test_read_depth_scale(tmp_path):
     cv2.imwrite(str(tmp_path / "d.png"), np.array([[0, 5000, 65535]], np.uint16))
     cam = load_camera(write_set(tmp_path / "s", [np.ones((1, 3), np.float32)], SMALL, depth_scale=1 / 5000)
                       / "camera.json")
-    np.testing.assert_allclose(read_depth(tmp_path / "d.png", cam), [[0.0, 1.0, 13.107]], rtol=1e-6)
+    np.testing.assert_allclose(read_depth(tmp_path / "d.png", cam.depth), [[0.0, 1.0, 13.107]], rtol=1e-6)
 
 
 @pytest.mark.parametrize("text, match", [
@@ -143,7 +143,7 @@ def test_sequence_and_camera_columns(tmp_path):
     (root / "manifest.csv").write_text("\n".join(lines) + "\n")
     ts = TraversalSet(root)
     assert ts.sequences == ["s1", "s2"]
-    assert ts.frame(0).intrinsics.fx == 50.0 and ts.frame(1).intrinsics.fx == 99.0
+    assert ts.frame(0).camera.fx == 50.0 and ts.frame(1).camera.fx == 99.0
 
 
 def test_data_index_pairs_and_reports_unpaired(tmp_path, capsys):

@@ -9,7 +9,7 @@ from torch.utils.data import DataLoader
 from gaft.adapters import LoRAQKVMLP
 from gaft.adapters.io import AdapterMismatchError, load_adapter
 from gaft.backbone import BackboneConfig, VisionTransformer, attention_rollout
-from gaft.data.traversal import ForEntDataModule
+from gaft.data.forent_datamodule import ForEntDataModule
 from gaft.modules import AdapterCheckpoint, GeoAnchoredAdaptation, NonFiniteLossError, geo_loss
 from gaft.priors import Proximity
 

@@ -8,12 +8,13 @@ import numpy as np
 import pytest
 from synth_fixtures import tiny_dataset
 
-from gaft.data.synth import generate, hazard_counts, hazard_plan, plane_from_pose, settings_for, write_previews
+from gaft.data.synth import generate, hazard_counts, hazard_plan, settings_for, write_previews
 from gaft.data.synth.corpus import SequenceSpec, render_sequence, sense_depth
 from gaft.data.synth.generate import VERSION, counts
-from gaft.data.synth.render import NEAR, _ground_hit, _pairs
+from gaft.data.synth.raycast import NEAR, ground_hit, pairs
 from gaft.data.synth.scene import Ground
 from gaft.data.synth.textures import textures
+from gaft.priors.geometry import plane_from_pose
 
 
 @pytest.fixture(scope="session")
@@ -75,9 +76,9 @@ def test_ground_truth_plane_matches_depth(tiny):
         assert np.median(np.abs(residual)) < 0.003, row["rgb"]
         assert np.percentile(np.abs(residual), 99) < 0.012, row["rgb"]
         # And the plane follows from the recorded height, pitch and roll.
-        n2, off2 = plane_from_pose(float(row["height"]), float(row["pitch"]), float(row["roll"]))
-        np.testing.assert_allclose(n2, n, atol=1e-5)
-        assert off2 == pytest.approx(float(row["offset"]))
+        plane = plane_from_pose(float(row["height"]), float(row["pitch"]), float(row["roll"]))
+        np.testing.assert_allclose(plane.normal, n, atol=1e-5)
+        assert plane.offset == pytest.approx(float(row["offset"]))
         assert 0.3 <= float(row["height"]) <= 0.5 and 10 <= float(row["pitch"]) <= 25 and abs(float(row["roll"])) <= 5
 
 
@@ -241,7 +242,7 @@ def test_texture_lookup_reads_the_mip_level():
 
 def test_pairs_enumerate_rectangles():
     rect = np.array([[2, 1, 4, 2], [-1, -1, -1, -1], [0, 0, 0, 0], [9, 3, 9, 4]])
-    pix, area = _pairs(rect, width=10)
+    pix, area = pairs(rect, width=10)
     assert area.tolist() == [6, 0, 1, 2]
     assert pix.tolist() == [12, 13, 14, 22, 23, 24, 0, 39, 49]
 
@@ -254,7 +255,7 @@ def test_ground_hit_plane_shortcut_and_march():
     # Not grazing: at a few degrees the 7 march samples can step over a bump (a far, foreshortened miss).
     yaw, pitch = np.meshgrid(np.radians(np.linspace(-85, 85, 19)), np.radians(np.linspace(4, 40, 10)))
     D = np.stack([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), -np.sin(pitch)]).reshape(3, -1)
-    t = _ground_hit(ground, origin, D.astype(np.float32))
+    t = ground_hit(ground, origin, D.astype(np.float32))
 
     def above(tt):  # height of o + t·d above the ground, float64; tt: [..., n]
         x, y, z = (origin[i] + tt * D[i] for i in range(3))

@@ -3,9 +3,10 @@ import pytest
 import torch
 from stage1_fixtures import make_traversal
 
+from gaft.data.forent_datamodule import ForEntDataModule, GlobalBatchSampler, split_by_sequence
+from gaft.data.frame_prior import compute_prior
 from gaft.data.rgbd import DatasetError
-from gaft.data.traversal import ForEntDataModule, GlobalBatchSampler, split_by_sequence
-from gaft.priors import Proximity, compute_prior
+from gaft.priors import Proximity
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +67,7 @@ def test_items_and_failed_frames(traversal):
     assert not bad["ok"] and bad["reason"] == "no_valid_depth" and bad["valid"].sum() == 0
     good = items["f000"]
     frame = dm.traversal.frame(0)
-    pre, result = compute_prior(Proximity(), frame.rgb, frame.depth, frame.intrinsics, "f000")
+    pre, result = compute_prior(Proximity(), frame.rgb, frame.depth, frame.camera, "f000")
     assert good["ok"] and good["image"].shape == (3, 224, 224) and good["prior"].shape == (224, 224)
     assert torch.equal(good["prior"], torch.from_numpy(result.prior))
     # ImageNet normalisation of the preprocessed RGB

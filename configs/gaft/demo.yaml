@@ -50,7 +50,7 @@ model:
     preview_every_n_steps: 20
     preview_frames: 4
 data:
-  class_path: gaft.data.traversal.ForEntDataModule
+  class_path: gaft.data.forent_datamodule.ForEntDataModule
   init_args:
     root: synth/small/traversal
     prior:

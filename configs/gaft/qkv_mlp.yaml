@@ -50,7 +50,7 @@ model:
     preview_every_n_steps: 200
     preview_frames: 8
 data:
-  class_path: gaft.data.traversal.ForEntDataModule
+  class_path: gaft.data.forent_datamodule.ForEntDataModule
   init_args:
     root: null                # --data.root DIR (holds manifest.csv)
     prior:

@@ -35,16 +35,16 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, default_collate
 
+from gaft.data.frame_prior import UNEXPECTED, compute_frame_prior
 from gaft.data.preprocess import normalize_rgb, preprocess
 from gaft.data.rgbd import MANIFEST, DatasetError, FrameError, TraversalSet
 from gaft.priors.cache import cache_record, differing_keys, prior_file, read_prior, read_record
-from gaft.priors.variants import GeometricPrior, compute_prior, limit_blas_threads
+from gaft.priors.variants import GeometricPrior, limit_blas_threads
 
 log = logging.getLogger(__name__)
 
 NOT_IN_CACHE = "not_in_cache"
 PRIOR_FAILED = "prior_failed"  # a cached frame whose W_valid is all zero (the cache keeps no reason per frame)
-UNEXPECTED = "unexpected_error"
 
 
 def split_by_sequence(sequences: Sequence[str], frame_ids: Sequence[str], val_frac: float,
@@ -131,12 +131,11 @@ class TraversalDataset(Dataset):
         index = self.indices[item]
         frame_id = self.traversal.frame_ids[index]
         try:
-            frame = self.traversal.frame(index)
             if self.prior_cache is None:
-                pre, result = compute_prior(self.prior, frame.rgb, frame.depth, frame.intrinsics, frame_id,
-                                            size=self.size, crop=self.crop)
+                pre, result = compute_frame_prior(self.traversal, index, self.prior, self.size, self.crop)
                 prior, valid, reason = result.prior, result.valid, result.failure or ""
             else:
+                frame = self.traversal.frame(index)
                 pre = preprocess(frame.rgb, None, None, size=self.size, crop=self.crop)
                 if not prior_file(self.prior_cache, frame_id).is_file():
                     return self._empty(frame_id, NOT_IN_CACHE)

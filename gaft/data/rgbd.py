@@ -26,7 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from gaft.data.preprocess import Intrinsics
+from gaft.camera import Camera
 from gaft.io import atomic_write
 
 MANIFEST = "manifest.csv"
@@ -53,14 +53,19 @@ class FrameError(ValueError):
 
 
 @dataclass(frozen=True)
-class Camera:
-    """One camera file: intrinsics of the full-size images and how depth is stored."""
+class DepthEncoding:
+    """How a camera file says its depth is stored."""
 
-    intrinsics: Intrinsics
-    width: int
-    height: int
-    depth_scale: float  # metres per stored unit of a 16-bit depth PNG
-    depth_max: float | None  # depth at or beyond this (metres) is invalid
+    scale: float = 0.001  # metres per stored unit of a 16-bit depth PNG
+    max: float | None = None  # depth at or beyond this (metres) is invalid
+
+
+@dataclass(frozen=True)
+class CameraFile:
+    """One camera file: the camera of the full-size images and the depth encoding."""
+
+    camera: Camera
+    depth: DepthEncoding
     path: str = ""
 
 
@@ -73,7 +78,7 @@ def _number(data: dict, key: str, where: str) -> float:
     return float(value)
 
 
-def load_camera(path: str | os.PathLike) -> Camera:
+def load_camera(path: str | os.PathLike) -> CameraFile:
     """Read and validate a camera file (fx/fy/cx/cy or "K", width, height, depth_scale[, depth_max])."""
     path = Path(path)
     where = str(path)
@@ -116,15 +121,13 @@ def load_camera(path: str | os.PathLike) -> Camera:
         depth_max = _number(data, "depth_max", where)
         if depth_max <= 0:
             raise DatasetError(f"{where}: key 'depth_max' must be > 0 or null, got {depth_max}")
-    return Camera(Intrinsics(float(fx), float(fy), float(cx), float(cy)), int(width), int(height),
-                  depth_scale, depth_max, where)
+    camera = Camera(float(fx), float(fy), float(cx), float(cy), int(width), int(height))
+    return CameraFile(camera, DepthEncoding(depth_scale, depth_max), where)
 
 
-def write_camera(path: str | os.PathLike, intrinsics: Intrinsics, width: int, height: int,
-                 depth_scale: float = 0.001, depth_max: float | None = None) -> None:
+def write_camera(path: str | os.PathLike, camera: Camera, depth: DepthEncoding = DepthEncoding()) -> None:
     """Write a camera file in the format :func:`load_camera` reads (atomically)."""
-    data = {"fx": intrinsics.fx, "fy": intrinsics.fy, "cx": intrinsics.cx, "cy": intrinsics.cy,
-            "width": int(width), "height": int(height), "depth_scale": depth_scale, "depth_max": depth_max}
+    data = {**camera.as_json(), "depth_scale": depth.scale, "depth_max": depth.max}
     atomic_write(path, json.dumps(data, indent=2) + "\n")
 
 
@@ -144,7 +147,7 @@ def _decode(path: Path, what: str) -> np.ndarray:
     return image
 
 
-def read_depth(path: str | os.PathLike, camera: Camera) -> np.ndarray:
+def read_depth(path: str | os.PathLike, encoding: DepthEncoding) -> np.ndarray:
     """Depth map [H, W] float32 metres, 0 where invalid, from a 16-bit PNG or a float .npy file."""
     path = Path(path)
     suffix = path.suffix.lower()
@@ -168,13 +171,13 @@ def read_depth(path: str | os.PathLike, camera: Camera) -> np.ndarray:
             raise FrameError("bad_depth_format", f"depth file {path}: expected a single-channel 16-bit PNG, got "
                                                  f"dtype {raw.dtype} with {1 if raw.ndim == 2 else raw.shape[2]} "
                                                  "channels")
-        depth = raw.astype(np.float32) * np.float32(camera.depth_scale)
+        depth = raw.astype(np.float32) * np.float32(encoding.scale)
     else:
         raise FrameError("bad_depth_format", f"depth file {path}: expected a .png (16-bit) or .npy file")
     with np.errstate(invalid="ignore"):
         valid = np.isfinite(depth) & (depth > 0)
-        if camera.depth_max is not None:
-            valid &= depth < camera.depth_max
+        if encoding.max is not None:
+            valid &= depth < encoding.max
     depth[~valid] = 0.0
     return depth
 
@@ -199,7 +202,7 @@ def read_rgb(path: str | os.PathLike) -> np.ndarray:
 class TraversalFrame:
     rgb: np.ndarray | None  # [H, W, 3] uint8
     depth: np.ndarray  # [H, W] float32 metres, 0 where invalid
-    intrinsics: Intrinsics  # of the full-size images
+    camera: Camera  # of the full-size images
     frame_id: str  # the RGB file's stem
     sequence: str
     rgb_path: Path
@@ -277,7 +280,7 @@ class TraversalSet:
             raise DatasetError(f"{path}: no frames listed")
         return rows
 
-    def _load_cameras(self) -> dict[str, Camera]:
+    def _load_cameras(self) -> dict[str, CameraFile]:
         cameras, problems = {}, []
         for name in sorted({r.camera for r in self._rows}):
             first = next(r.line for r in self._rows if r.camera == name)
@@ -314,6 +317,10 @@ class TraversalSet:
         return [r.sequence for r in self._rows]
 
     def camera(self, i: int) -> Camera:
+        """Camera of frame ``i``'s full-size images."""
+        return self._cameras[self._rows[i].camera].camera
+
+    def camera_file(self, i: int) -> CameraFile:
         return self._cameras[self._rows[i].camera]
 
     def location(self, i: int) -> str:
@@ -324,15 +331,15 @@ class TraversalSet:
 
     def depth(self, i: int) -> np.ndarray:
         """Depth map of frame ``i`` [H, W] float32 metres (0 invalid), checked against its camera's size."""
-        row, camera = self._rows[i], self.camera(i)
-        path = self.root / row.depth
+        row, file = self._rows[i], self.camera_file(i)
+        camera, path = file.camera, self.root / row.depth
         try:
-            depth = read_depth(path, camera)
+            depth = read_depth(path, file.depth)
         except FrameError as exc:
             raise self._frame_error(i, exc) from exc
-        if depth.shape != (camera.height, camera.width):
+        if depth.shape != camera.shape:
             raise FrameError("size_mismatch", f"depth file {path} is {depth.shape[1]}x{depth.shape[0]} but camera "
-                                              f"{camera.path} says {camera.width}x{camera.height} "
+                                              f"{file.path} says {camera.width}x{camera.height} "
                                               f"({self.location(i)})")
         return depth
 
@@ -353,7 +360,7 @@ class TraversalSet:
                 raise FrameError("size_mismatch", f"RGB file {rgb_path} is {image.shape[1]}x{image.shape[0]} but "
                                                   f"depth file {depth_path} is {depth.shape[1]}x{depth.shape[0]} "
                                                   f"({self.location(i)})")
-        return TraversalFrame(image, depth, camera.intrinsics, rgb_path.stem, row.sequence, rgb_path, depth_path)
+        return TraversalFrame(image, depth, camera, rgb_path.stem, row.sequence, rgb_path, depth_path)
 
 
 # building a manifest --------------------------------------------------------------------------

@@ -14,7 +14,6 @@ from gaft.priors.variants import (
     PriorResult,
     Proximity,
     build_prior,
-    compute_prior,
     limit_blas_threads,
 )
 
@@ -30,7 +29,6 @@ __all__ = [
     "RansacConfig",
     "build_prior",
     "limit_blas_threads",
-    "compute_prior",
     "fit_ground_plane",
     "plane_from_pose",
     "proximity_map",

@@ -10,11 +10,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import lru_cache
 
 import numpy as np
 
-from gaft.data.preprocess import Intrinsics
+from gaft.camera import Camera
 
 
 @dataclass(frozen=True)
@@ -58,24 +57,15 @@ def plane_from_pose(camera_height: float, pitch_deg: float, roll_deg: float = 0.
     return oriented_plane(up, camera_height)
 
 
-@lru_cache(maxsize=64)
-def _rays(fx: float, fy: float, cx: float, cy: float, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
-    rx = ((np.arange(width, dtype=np.float64) - cx) / fx).astype(np.float32)  # [W]
-    ry = ((np.arange(height, dtype=np.float64) - cy) / fy).astype(np.float32)  # [H]
-    rx.flags.writeable = False
-    ry.flags.writeable = False
-    return rx, ry
+def rays(camera: Camera, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel rays of a depth map taken by ``camera``: x/z per column [W], y/z per row [H] (read-only, cached)."""
+    camera.check(depth.shape, "depth map")
+    return camera.rays()
 
 
-def rays(intrinsics: Intrinsics, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per-column x/z ([W]) and per-row y/z ([H]) of the pixel rays (read-only, cached)."""
-    k = intrinsics
-    return _rays(float(k.fx), float(k.fy), float(k.cx), float(k.cy), int(height), int(width))
-
-
-def backproject(depth: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
+def backproject(depth: np.ndarray, camera: Camera) -> np.ndarray:
     """Points [H, W, 3] float32 in the camera frame (0 where depth is 0)."""
-    rx, ry = rays(intrinsics, *depth.shape)
+    rx, ry = rays(camera, depth)
     points = np.empty((*depth.shape, 3), dtype=np.float32)
     np.multiply(depth, rx[None, :], out=points[..., 0])
     np.multiply(depth, ry[:, None], out=points[..., 1])
@@ -83,9 +73,9 @@ def backproject(depth: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
     return points
 
 
-def signed_height(depth: np.ndarray, intrinsics: Intrinsics, plane: Plane) -> np.ndarray:
+def signed_height(depth: np.ndarray, camera: Camera, plane: Plane) -> np.ndarray:
     """ê = n·p + δ for every pixel [H, W] float32 (NaN where depth is invalid)."""
-    rx, ry = rays(intrinsics, *depth.shape)
+    rx, ry = rays(camera, depth)
     n = np.asarray(plane.normal, dtype=np.float32)
     # n·p = d · (n·ray), and n·ray separates into a column term and a row term: no [H, W, 3] cloud needed.
     gain = (n[0] * rx)[None, :] + (n[1] * ry + n[2])[:, None]  # [H, W]

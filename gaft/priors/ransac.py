@@ -25,8 +25,8 @@ from functools import lru_cache
 
 import numpy as np
 
-from gaft.data.preprocess import Intrinsics
-from gaft.priors.geometry import Plane, oriented_plane, rays
+from gaft.camera import Camera
+from gaft.priors.geometry import Plane, oriented_plane
 
 # Failure reasons (counted by ``gaft prior``; W_valid ≡ 0 for such frames).
 NO_VALID_DEPTH = "no_valid_depth"
@@ -97,16 +97,17 @@ def seed_rows(height: int, seed_rows_frac: float) -> int:
 
 
 @lru_cache(maxsize=64)
-def _band_rays(intrinsics: Intrinsics, height: int, width: int, rows: int) -> tuple[np.ndarray, np.ndarray]:
-    rx, ry = rays(intrinsics, height, width)
-    return np.tile(rx, rows), np.repeat(ry[height - rows:], width)  # [rows · W] each, row-major
+def _band_rays(camera: Camera, rows: int) -> tuple[np.ndarray, np.ndarray]:
+    rx, ry = camera.rays()
+    return np.tile(rx, rows), np.repeat(ry[camera.height - rows:], camera.width)  # [rows · W] each, row-major
 
 
-def seed_points(depth: np.ndarray, intrinsics: Intrinsics, seed_rows_frac: float) -> np.ndarray:
+def seed_points(depth: np.ndarray, camera: Camera, seed_rows_frac: float) -> np.ndarray:
     """Valid points of the seed rows, homogeneous [4, N] float32 (x, y, z, 1)."""
+    camera.check(depth.shape, "depth map")
     h, w = depth.shape
     rows = seed_rows(h, seed_rows_frac)
-    rx, ry = _band_rays(intrinsics, h, w, rows)
+    rx, ry = _band_rays(camera, rows)
     band = depth[h - rows:].reshape(-1)  # [rows · W]
     idx = np.flatnonzero(band > 0)
     d = band[idx]
@@ -157,10 +158,10 @@ def _plausible(hyp: np.ndarray, config: RansacConfig) -> np.ndarray:
     return ok
 
 
-def fit_ground_plane(depth: np.ndarray, intrinsics: Intrinsics, config: RansacConfig, seed: int,
+def fit_ground_plane(depth: np.ndarray, camera: Camera, config: RansacConfig, seed: int,
                      frame_id: str) -> PlaneFit:
     """RANSAC ground plane of a depth map [H, W] float32 metres (0 invalid); never raises on bad data."""
-    points = seed_points(depth, intrinsics, config.seed_rows_frac)  # [4, N]
+    points = seed_points(depth, camera, config.seed_rows_frac)  # [4, N]
     n = points.shape[1]
     if n < config.min_seed_points:
         reason = NO_VALID_DEPTH if n == 0 and not (depth > 0).any() else TOO_FEW_SEED_POINTS

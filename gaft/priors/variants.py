@@ -2,10 +2,10 @@
 
 Every variant is a small picklable object with a common call::
 
-    result = prior(depth, intrinsics, frame_id)   # depth [224, 224] float32 metres, already preprocessed
+    result = prior(depth, camera, frame_id)   # depth [224, 224] float32 metres, already preprocessed
 
 and ``params()``, a JSON-serialisable dict (name and every parameter) that identifies a cache of
-priors. :func:`compute_prior` runs the shared preprocessing first; it is what loader workers call.
+priors. Reading and preprocessing a frame first is the data layer's work (``gaft.data.frame_prior``).
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gaft.data.preprocess import Intrinsics, Preprocessed, preprocess
+from gaft.camera import Camera
 from gaft.priors.geometry import Plane, min_positive_depth, plane_from_pose, proximity_map, signed_height
 from gaft.priors.ransac import NO_VALID_DEPTH, RansacConfig, fit_ground_plane
 from gaft.registry import PRIORS
@@ -75,14 +75,15 @@ class GeometricPrior:
         args = ", ".join(f"{k}={v!r}" for k, v in self.params().items() if k != "name")
         return f"{type(self).__name__}({args})"
 
-    def plane(self, depth: np.ndarray, intrinsics: Intrinsics, frame_id: str) -> tuple[Plane | None, str | None, str]:
+    def plane(self, depth: np.ndarray, camera: Camera, frame_id: str) -> tuple[Plane | None, str | None, str]:
         """(plane, failure reason, detail) of a frame."""
         raise NotImplementedError
 
-    def __call__(self, depth: np.ndarray, intrinsics: Intrinsics, frame_id: str) -> PriorResult:
-        """M* of a preprocessed depth map [H, W] float32 metres (0 invalid) with its adjusted intrinsics."""
+    def __call__(self, depth: np.ndarray, camera: Camera, frame_id: str) -> PriorResult:
+        """M* of a preprocessed depth map [H, W] float32 metres (0 invalid) with its camera (after the crop)."""
         if depth.ndim != 2:
             raise ValueError(f"depth must be [H, W], got shape {depth.shape}")
+        camera.check(depth.shape, "depth map")
         depth = np.ascontiguousarray(depth, dtype=np.float32)
         d_min = min_positive_depth(depth)
         if d_min is None:
@@ -91,10 +92,10 @@ class GeometricPrior:
         height = None
         plane = None
         if self.uses_height:
-            plane, failure, detail = self.plane(depth, intrinsics, frame_id)
+            plane, failure, detail = self.plane(depth, camera, frame_id)
             if failure is not None:
                 return _failed(depth.shape, failure, detail)
-            height = signed_height(depth, intrinsics, plane)
+            height = signed_height(depth, camera, plane)
         prior = proximity_map(depth, valid, height, epsilon=self.epsilon, e_max=self.e_max, lam=self.lam,
                               d_max=self.d_max, d_min=d_min)
         return PriorResult(prior, valid.astype(np.float32), height, None, plane)
@@ -122,8 +123,8 @@ class _RansacPrior(GeometricPrior):
                 "min_inlier_frac": r.min_inlier_frac, "score_points": int(r.score_points),
                 "max_tilt_deg": r.max_tilt_deg, "min_camera_height": r.min_camera_height}
 
-    def plane(self, depth, intrinsics, frame_id):
-        fit = fit_ground_plane(depth, intrinsics, self.ransac, self.seed, frame_id)
+    def plane(self, depth, camera, frame_id):
+        fit = fit_ground_plane(depth, camera, self.ransac, self.seed, frame_id)
         return fit.plane, fit.failure, fit.detail
 
 
@@ -177,7 +178,7 @@ class FixedPlane(GeometricPrior):
         return {**super().params(), "camera_height": self.camera_height, "pitch_deg": self.pitch_deg,
                 "roll_deg": self.roll_deg}
 
-    def plane(self, depth, intrinsics, frame_id):
+    def plane(self, depth, camera, frame_id):
         return self._plane, None, ""
 
 
@@ -208,17 +209,6 @@ def build_prior(name: str = "proximity", **params) -> GeometricPrior:
     if unknown:
         raise ValueError(f"unknown parameter(s) {unknown} for prior {name!r}; known: {', '.join(known)}")
     return factory(**params)
-
-
-def compute_prior(prior, rgb: np.ndarray | None, depth: np.ndarray, intrinsics: Intrinsics, frame_id: str,
-                  size: int = 224, crop: int = 448) -> tuple[Preprocessed, PriorResult]:
-    """Shared preprocessing (crop, resize, intrinsics) then the prior: what Stage 1 loader workers call.
-
-    ``rgb``: [H, W, 3] uint8 or None; ``depth``: [H, W] float32 metres, 0 invalid (as the readers return it);
-    ``intrinsics`` of the full-size images. Returns the preprocessed frame and M* at ``size``.
-    """
-    pre = preprocess(rgb, depth, intrinsics, size=size, crop=crop)
-    return pre, prior(pre.depth, pre.intrinsics, frame_id)
 
 
 def limit_blas_threads(threads: int = 1) -> None:

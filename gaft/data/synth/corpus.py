@@ -18,24 +18,20 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from gaft.camera import Camera
 from gaft.data.synth import layout
-from gaft.data.synth.render import (
-    CameraModel,
-    corners,
-    path_shadows,
-    project_boxes,
-    render,
-    render_tables,
-    scene_boxes,
-)
+from gaft.data.synth.primitives import corners, scene_boxes
+from gaft.data.synth.raycast import project_boxes
+from gaft.data.synth.render import render, render_tables
 from gaft.data.synth.scene import Scene, camera_pose, concat_cones, pitch_roll_from_normal, plane_in_camera
+from gaft.data.synth.sunlight import path_shadows
 from gaft.data.synth.textures import textures
 from gaft.io import atomic_write
 
-TRAVERSAL_CAMERA = CameraModel(fx=386.5, fy=386.5, cx=321.2, cy=238.9, width=640, height=480)
+TRAVERSAL_CAMERA = Camera(fx=386.5, fy=386.5, cx=321.2, cy=238.9, width=640, height=480)
 # The rover's camera: lower, narrower (63° horizontal field of view) and 480×360, a different sensor
 # from the legged robot's; the shared preprocessing crops its bottom-centre 360 px square.
-HAZARD_CAMERA = CameraModel(fx=390.0, fy=390.0, cx=238.2, cy=182.3, width=480, height=360)
+HAZARD_CAMERA = Camera(fx=390.0, fy=390.0, cx=238.2, cy=182.3, width=480, height=360)
 DEPTH_SCALE = 0.001  # metres per stored unit (RealSense convention)
 DEPTH_RANGE = 7.0  # metres: farther returns are invalid (0)
 NOISE_SEED = 20240612  # the depth sensor's noise table (part of the sensor model, like the textures)

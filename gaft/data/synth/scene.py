@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-# Materials (index into render.MATERIALS).
+# Materials (index into the tables of gaft.data.synth.materials).
 BARK, LOG, LOG_LIGHT, STUMP, PROTRUSION, ROCK, LEAF, TWIG = range(1, 9)
 
 
@@ -168,18 +168,12 @@ def plane_in_camera(ground: Ground, pose: Pose) -> tuple[np.ndarray, float]:
     return n, offset
 
 
-def plane_from_pose(height: float, pitch_deg: float, roll_deg: float) -> tuple[np.ndarray, float]:
-    """Ground plane in camera coordinates from camera height, pitch (down) and roll, as recorded.
-
-    n = (sin r·cos p, −cos r·cos p, −sin p), offset = height, so n·p + offset is the height above ground.
-    """
-    p, r = np.radians(pitch_deg), np.radians(roll_deg)
-    n = np.array([np.sin(r) * np.cos(p), -np.cos(r) * np.cos(p), -np.sin(p)])
-    return n, float(height)
-
-
 def pitch_roll_from_normal(n: np.ndarray) -> tuple[float, float]:
-    """Inverse of :func:`plane_from_pose`: (pitch, roll) in degrees from the camera-frame plane normal."""
+    """(pitch, roll) in degrees from the camera-frame plane normal n = (sin r·cos p, −cos r·cos p, −sin p).
+
+    The inverse of :func:`gaft.priors.geometry.plane_from_pose`, which gives the plane of a recorded
+    (height, pitch, roll).
+    """
     pitch = float(np.degrees(np.arcsin(-np.clip(n[2], -1.0, 1.0))))
     roll = float(np.degrees(np.arctan2(n[0], -n[1])))
     return pitch, roll
