@@ -47,9 +47,15 @@ def discover() -> dict[str, ModuleType]:
 
 def new_parser(prog: str, description: str | None):
     """A jsonargparse parser with ``--config`` (and so ``--print_config``), as every command has."""
-    from jsonargparse import ActionConfigFile, ArgumentParser
+    import argparse
 
-    parser = ArgumentParser(prog=prog, description=description, default_meta=False, exit_on_error=True)
+    from jsonargparse import ActionConfigFile, ArgumentParser, DefaultHelpFormatter
+
+    class Formatter(argparse.RawDescriptionHelpFormatter, DefaultHelpFormatter):
+        """Keeps the line breaks of a command's description (its examples)."""
+
+    parser = ArgumentParser(prog=prog, description=description, default_meta=False, exit_on_error=True,
+                            formatter_class=Formatter)
     parser.add_argument("--config", action=ActionConfigFile, help="config file(s) (YAML), merged in order")
     return parser
 

@@ -1,19 +1,24 @@
-"""``gaft adapters``: every registered adapter (plugins included) with its trainable parameter count."""
+"""Every registered adapter (plugins included) with its trainable parameter count on a backbone preset.
+
+    gaft adapters --backbone dinov2_vits14 --img_size 224
+"""
 
 from __future__ import annotations
-
-import argparse
 
 HELP = "list registered adapters (plugins included) with their trainable parameters on a backbone"
 
 
-def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--backbone", default="dinov2_vits14", help="backbone preset (default: %(default)s)")
-    parser.add_argument("--img-size", type=int, default=224, help="working image size (default: %(default)s)")
+def add_arguments(parser) -> None:
+    parser.add_function_arguments(adapter_table, nested_key=None)
 
 
 def adapter_table(backbone: str = "dinov2_vits14", img_size: int = 224) -> list[tuple[str, str, str, str]]:
-    """Rows ``(name, exact count, millions, origin)``; the backbone is built on the meta device (no memory)."""
+    """Rows ``(name, exact count, millions, origin)``; the backbone is built on the meta device (no memory).
+
+    Args:
+        backbone: backbone preset.
+        img_size: working image size in pixels.
+    """
     from gaft.backbone import build_backbone
     from gaft.registry import ADAPTERS
 
@@ -29,7 +34,7 @@ def adapter_table(backbone: str = "dinov2_vits14", img_size: int = 224) -> list[
     return rows
 
 
-def run(args: argparse.Namespace) -> int:
+def run(args) -> int:
     import sys
 
     from gaft.backbone import PRESETS

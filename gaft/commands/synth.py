@@ -1,42 +1,36 @@
-"""``gaft synth``: write the synthetic forest benchmark (traversal RGB-D + hazard RGB) to a folder."""
+"""Write the synthetic forest benchmark (traversal RGB-D + hazard RGB) to a folder.
+
+    gaft synth --out synth/small --preset small --workers 2 --preview 8
+
+The options are the arguments of :func:`gaft.data.synth.generate`; a folder that holds the same dataset
+half-written is completed, one with other settings is refused unless ``--overwrite true``.
+"""
 
 from __future__ import annotations
-
-import argparse
 
 HELP = "generate the synthetic forest benchmark (Stage 1 RGB-D traversal + Stage 2 hazard set)"
 
 
-def configure(parser: argparse.ArgumentParser) -> None:
+def add_arguments(parser) -> None:
+    from gaft.data.synth import generate
+
     parser.add_argument("--out", required=True, help="output folder (created; must be empty or hold this dataset)")
-    parser.add_argument("--preset", default="small", choices=("paper", "small", "tiny"),
-                        help="paper: 3,000 traversal frames + the paper's hazard counts; small: the demo; "
-                             "tiny: unit tests (default: small)")
-    parser.add_argument("--scale", type=float, default=None,
-                        help="factor on the paper's hazard counts (default: the preset's)")
-    parser.add_argument("--traversal-frames", type=int, default=None,
-                        help="number of traversal frames (default: the preset's)")
-    parser.add_argument("--seed", type=int, default=0, help="dataset seed (default: 0)")
-    parser.add_argument("--workers", type=int, default=1, help="worker processes (default: 1)")
-    parser.add_argument("--preview", type=int, default=0, metavar="N",
-                        help="write contact sheets of N frames per corpus (default: 0, none)")
-    parser.add_argument("--overwrite", action="store_true",
-                        help="replace a dataset with other settings (or other content) in --out")
+    parser.add_function_arguments(generate, nested_key=None, skip={"out_dir", "progress"})
 
 
-def run(args: argparse.Namespace) -> int:
+def run(cfg) -> int:
     import json
     import sys
 
     from gaft.data.synth import generate
 
-    if args.workers < 1:
+    if cfg.workers < 1:
         print("gaft synth: --workers must be >= 1", file=sys.stderr)
         return 2
     try:
-        meta = generate(args.out, preset=args.preset, seed=args.seed, scale=args.scale, workers=args.workers,
-                        preview=args.preview, progress=True, traversal_frames=args.traversal_frames,
-                        overwrite=args.overwrite)
+        meta = generate(cfg.out, preset=cfg.preset, seed=cfg.seed, scale=cfg.scale, workers=cfg.workers,
+                        preview=cfg.preview, progress=True, traversal_frames=cfg.traversal_frames,
+                        overwrite=cfg.overwrite)
     except (FileExistsError, ValueError) as err:
         print(f"gaft synth: {err}", file=sys.stderr)
         return 2

@@ -10,6 +10,7 @@ import os
 import shutil
 import time
 from pathlib import Path
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -106,15 +107,25 @@ def _worker(args) -> tuple[SequenceSpec, dict]:
     return spec, render_sequence(out, spec, seed)
 
 
-def generate(out_dir: str | os.PathLike, preset: str = "tiny", seed: int = 0, scale: float | None = None,
-             workers: int = 1, preview: int = 0, progress: bool = True, traversal_frames: int | None = None,
-             overwrite: bool = False) -> dict:
+def generate(out_dir: str | os.PathLike, preset: Literal["paper", "small", "tiny"] = "small", seed: int = 0,
+             scale: float | None = None, workers: int = 1, preview: int = 0, progress: bool = True,
+             traversal_frames: int | None = None, overwrite: bool = False) -> dict:
     """Generate the synthetic forest benchmark into ``out_dir`` and return its synth.json content.
 
-    ``preset``: paper | small | tiny (see ``PRESETS``); ``scale`` overrides the hazard-count factor and
-    ``traversal_frames`` the traversal size. An interrupted run with the same settings resumes; a
-    folder holding anything else is refused unless ``overwrite``. ``preview`` > 0 writes contact sheets
-    of that many frames per corpus.
+    An interrupted run with the same settings resumes; a folder holding anything else is refused unless
+    ``overwrite``.
+
+    Args:
+        out_dir: output folder (created; must be empty or hold this dataset).
+        preset: ``paper`` (3,000 traversal frames + the paper's hazard counts), ``small`` (the demo) or
+            ``tiny`` (unit tests); see ``PRESETS``.
+        seed: dataset seed.
+        scale: factor on the paper's hazard counts (default: the preset's).
+        workers: worker processes.
+        preview: write contact sheets of this many frames per corpus (0: none).
+        progress: show a progress bar.
+        traversal_frames: number of traversal frames (default: the preset's).
+        overwrite: replace a dataset with other settings (or other content) in ``out_dir``.
     """
     settings = settings_for(preset, seed, scale, traversal_frames)
     out = Path(out_dir)
