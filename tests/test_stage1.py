@@ -1,4 +1,5 @@
 import copy
+import json
 
 import lightning.pytorch as pl
 import pytest
@@ -141,6 +142,18 @@ def test_checkpoints_hold_the_adapter_only_and_export_it(traversal, tmp_path):
                           {"name": "lora_qkv_mlp", "init_args": {"r": 4}})
     for key, value in module.adapter.state_dict().items():
         assert torch.equal(loaded.state_dict()[key], value)
+    # Lightning's checkpoint contract: the recorded hyperparameters are the init arguments
+    restored = GeoAnchoredAdaptation.load_from_checkpoint(tmp_path / "ck" / "last.ckpt", weights_only=False)
+    assert restored.beta_kl == 0.05 and restored.lr == 5e-3 and restored.adapter.num_parameters() == \
+        module.adapter.num_parameters()
+    for key, value in module.adapter.state_dict().items():
+        assert torch.equal(restored.adapter.state_dict()[key], value), key
+    hparams = {k: v for k, v in saved["hyper_parameters"].items() if k != "_class_path"}
+    assert GeoAnchoredAdaptation(**hparams).adapter.num_parameters() == module.adapter.num_parameters()
+    assert saved["gaft"]["adapter_parameters"] == module.adapter.num_parameters()  # derived facts live apart
+    # the adapter files follow the checkpoints Lightning keeps: a better best replaces its adapter too
+    record = json.loads((tmp_path / "ck" / "best.adapter.json").read_text())
+    assert record["training"]["checkpoint"] == "best.ckpt" and "val/loss" in record["training"]
     # resuming into another backbone is refused with what differs
     other = _module(backbone=BackboneConfig(name="tiny", seed=9))
     with pytest.raises(AdapterMismatchError, match="weights_sha256"):
@@ -158,3 +171,17 @@ def test_non_finite_loss_names_the_step_and_frames(traversal, tmp_path):
     names = ", ".join(x["frame_id"] for x in poisoned[2:])
     with pytest.raises(NonFiniteLossError, match=rf"step 1 \(epoch 0, batch 1\).*frames of the batch: {names}"):
         _trainer(tmp_path, max_steps=5).fit(module, loader)
+
+
+def test_adapter_files_follow_the_checkpoints_lightning_keeps(traversal, tmp_path):
+    ck = tmp_path / "ck"
+    # no monitor, top 1: Lightning keeps the newest checkpoint only
+    checkpoint = AdapterCheckpoint(dirpath=ck, save_top_k=1, filename="ep{epoch}", auto_insert_metric_name=False)
+    _trainer(tmp_path, max_epochs=2, callbacks=[checkpoint]).fit(_module(), _data(traversal))
+    assert sorted(p.name for p in ck.iterdir()) == ["ep1.adapter.json", "ep1.adapter.safetensors", "ep1.ckpt"]
+    # a resumed fit leaves the adapters of checkpoints it does not rewrite as they were
+    stamp = (ck / "ep1.adapter.safetensors").stat().st_mtime_ns
+    again = AdapterCheckpoint(dirpath=ck, save_top_k=-1, filename="ep{epoch}", auto_insert_metric_name=False)
+    _trainer(tmp_path, max_epochs=3, callbacks=[again]).fit(_module(), _data(traversal), ckpt_path=str(ck / "ep1.ckpt"))
+    assert (ck / "ep1.adapter.safetensors").stat().st_mtime_ns == stamp
+    assert (ck / "ep2.adapter.safetensors").is_file()

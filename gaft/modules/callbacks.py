@@ -21,10 +21,10 @@ class AdapterCheckpoint(ModelCheckpoint):
 
     Lightning's ``.ckpt`` is for resuming; ``NAME.adapter.safetensors`` + ``NAME.adapter.json`` is what
     Stage 2 loads (:func:`gaft.adapters.io.load_adapter`). After each of the hooks in which
-    ``ModelCheckpoint`` saves, every checkpoint file it keeps (``best_k_models``, ``last_model_path``)
-    that was written since the last look gets its adapter written from the module's current weights —
-    the weights that checkpoint holds, since both happen in the same hook. Adapter files whose checkpoint
-    Lightning removed go too. The module must provide ``export_adapter(path, **facts)``.
+    ``ModelCheckpoint`` saves, every checkpoint file it keeps (``best_k_models``, ``best_model_path``,
+    ``last_model_path``) that was written since the last look gets its adapter written from the module's
+    current weights — the weights that checkpoint holds, since both happen in the same hook. Adapter files
+    whose checkpoint Lightning removed go too. The module must provide ``export_adapter(path, **facts)``.
     """
 
     def __init__(self, *args, **kwargs) -> None:
@@ -45,7 +45,7 @@ class AdapterCheckpoint(ModelCheckpoint):
         self._sync(trainer, pl_module)
 
     def _kept(self, check: bool = True) -> list[Path]:
-        paths = [*self.best_k_models, self.last_model_path]
+        paths = [*self.best_k_models, self.best_model_path, self.last_model_path]
         if not check and self.dirpath is not None and Path(self.dirpath).is_dir():
             paths += [str(p) for p in Path(self.dirpath).glob("*.ckpt")]
         return sorted({Path(p) for p in paths if p and Path(p).is_file()})

@@ -83,9 +83,11 @@ class GeoAnchoredAdaptation(pl.LightningModule):
         ):
             if not ok or (isinstance(value, float) and not math.isfinite(value)):
                 raise ValueError(f"model.{key} must be {expected}, got {value!r}")
-        # The init arguments as plain config values (the adapter as class_path + init_args): a checkpoint then
-        # rebuilds this module with load_from_checkpoint, and LightningCLI reads them back as a model config.
+        # The init arguments as plain config values (the adapter as class_path + init_args), and the class in
+        # LightningCLI's "_class_path" key: load_from_checkpoint rebuilds this module from them, and LightningCLI
+        # reads them back as the model config of a resumed fit.
         self.save_hyperparameters({
+            "_class_path": f"{type(self).__module__}.{type(self).__qualname__}",
             "backbone": asdict(backbone), "adapter": adapter.class_spec(), "beta_kl": float(beta_kl), "lr": float(lr),
             "weight_decay": float(weight_decay), "warmup_frac": float(warmup_frac), "min_lr_frac": float(min_lr_frac),
             "betas": [float(b) for b in betas], "preview_every_n_steps": int(preview_every_n_steps),
