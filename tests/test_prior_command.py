@@ -68,10 +68,10 @@ def test_bad_frames_are_counted_and_never_stop_the_run(dataset, tmp_path, capsys
     assert (out / "frame_0000.npz").stat().st_mtime_ns == mtime
 
     # other parameters are refused, naming the key, unless --overwrite
-    assert main(["prior", "--data", str(dataset), "--out", str(out), "--set", "lam=0.5"]) == 2
+    assert main(["prior", "--data", str(dataset), "--out", str(out), "--prior.lam", "0.5"]) == 2
     err = capsys.readouterr().err
     assert "prior.lam" in err and "--overwrite" in err
-    assert main(["prior", "--data", str(dataset), "--out", str(out), "--set", "lam=0.5", "--overwrite"]) == 0
+    assert main(["prior", "--data", str(dataset), "--out", str(out), "--prior.lam", "0.5", "--overwrite", "true"]) == 0
     assert summary(out)["done"] == 6
     assert json.loads((out / "prior.json").read_text())["prior"]["lam"] == 0.5
     assert not (out / "previews" / "frame_0000.png").exists()  # made with the old parameters: removed
@@ -79,8 +79,8 @@ def test_bad_frames_are_counted_and_never_stop_the_run(dataset, tmp_path, capsys
 
 def test_workers_match_a_single_process(dataset, tmp_path):
     one, two = tmp_path / "one", tmp_path / "two"
-    assert main(["prior", "--data", str(dataset), "--out", str(one), "--seed", "3"]) == 0
-    assert main(["prior", "--data", str(dataset), "--out", str(two), "--seed", "3", "--workers", "2"]) == 0
+    assert main(["prior", "--data", str(dataset), "--out", str(one), "--prior.seed", "3"]) == 0
+    assert main(["prior", "--data", str(dataset), "--out", str(two), "--prior.seed", "3", "--workers", "2"]) == 0
     assert summary(two)["done"] == 6 and summary(two)["unreadable"] == 4
     for i in (0, 1, 2, 3, 8, 9):
         a, b = read_prior(one, f"frame_{i:04d}"), read_prior(two, f"frame_{i:04d}")
@@ -90,11 +90,11 @@ def test_workers_match_a_single_process(dataset, tmp_path):
 
 def test_bad_arguments(dataset, tmp_path, capsys):
     out = str(tmp_path / "x")
-    assert main(["prior", "--data", str(dataset), "--out", out, "--set", "lamda=1"]) == 2
-    assert "unknown parameter(s) ['lamda']" in capsys.readouterr().err
-    assert main(["prior", "--data", str(dataset), "--out", out, "--set", "e_max=0.01"]) == 2
+    assert main(["prior", "--data", str(dataset), "--out", out, "--prior.lamda", "1"]) == 2
+    assert "Option 'lamda' is not accepted" in capsys.readouterr().err
+    assert main(["prior", "--data", str(dataset), "--out", out, "--prior.e_max", "0.01"]) == 2
     assert "'e_max'" in capsys.readouterr().err
-    assert main(["prior", "--data", str(dataset), "--out", out, "--variant", "nope"]) == 2
-    assert "known priors" in capsys.readouterr().err
+    assert main(["prior", "--data", str(dataset), "--out", out, "--prior", "nope"]) == 2
+    assert "nope" in capsys.readouterr().err
     assert main(["prior", "--data", str(tmp_path), "--out", out]) == 2
     assert "manifest" in capsys.readouterr().err

@@ -4,7 +4,8 @@
 #
 #   python -c "from gaft.data.synth import generate; generate('synth/tiny', preset='tiny')"   # writes synth/tiny/hazard
 #   gaft test --config configs/probe/demo_frozen.yaml
-#   gaft loso --features runs/probe/demo_frozen/features_mean.npz --out runs/probe/demo_frozen_mean --repetitions 5 --folds 3
+#   gaft loso --features runs/probe/demo_frozen/features_mean.npz --out runs/probe/demo_frozen_mean \
+#             --protocol.repetitions 5 --protocol.folds 3
 seed_everything: 0
 trainer:
   accelerator: cpu

@@ -54,7 +54,7 @@ def new_parser(prog: str, description: str | None):
     class Formatter(argparse.RawDescriptionHelpFormatter, DefaultHelpFormatter):
         """Keeps the line breaks of a command's description (its examples)."""
 
-    parser = ArgumentParser(prog=prog, description=description, default_meta=False, exit_on_error=True,
+    parser = ArgumentParser(prog=prog, description=description, default_meta=False, exit_on_error=False,
                             formatter_class=Formatter)
     parser.add_argument("--config", action=ActionConfigFile, help="config file(s) (YAML), merged in order")
     return parser
@@ -78,8 +78,17 @@ def build_parser(name: str, module: ModuleType):
 
 def run_command(name: str, module: ModuleType, argv: list[str]) -> int:
     """Parse ``argv`` with the command's parser and run it; returns the exit status."""
+    import sys
+
+    from jsonargparse import ArgumentError
+
     parser = build_parser(name, module)
-    cfg = parser.instantiate_classes(parser.parse_args(argv))  # dataclass groups and class_path values → objects
+    try:
+        cfg = parser.instantiate_classes(parser.parse_args(argv))  # dataclass groups, class_path values → objects
+    except (ArgumentError, ValueError, TypeError) as err:
+        # a value the parser or a constructor refused: the message names the key; the traceback adds nothing
+        print(f"gaft {name}: {err}\nRun 'gaft {name} --help' for the options.", file=sys.stderr)
+        return 2
     verbs: dict[str, Verb] | None = getattr(module, "VERBS", None)
     if verbs:
         verb = cfg.verb
