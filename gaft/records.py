@@ -33,9 +33,12 @@ def differing_keys(recorded: Mapping[str, Any], requested: Mapping[str, Any]) ->
     return sorted(k for k in set(a) | set(b) if a.get(k, MISSING) != b.get(k, MISSING))
 
 
-def differences(recorded: Mapping[str, Any], requested: Mapping[str, Any], recorded_as: str = "recorded",
-                requested_as: str = "requested") -> list[str]:
-    """One line per differing dotted key: ``key: recorded X, requested Y`` (the words are configurable)."""
+def differences(recorded: Mapping[str, Any], requested: Mapping[str, Any],
+                template: str = "{key}: recorded {recorded}, requested {requested}") -> list[str]:
+    """One line per differing dotted key, ``key: recorded X, requested Y`` by default (values as ``repr``).
+
+    ``template`` words a line for its context (``"{key}: {recorded} in the file, {requested} here"``).
+    """
     a, b = flatten(recorded), flatten(requested)
-    return [f"{key}: {recorded_as} {a.get(key, MISSING)!r}, {requested_as} {b.get(key, MISSING)!r}"
+    return [template.format(key=key, recorded=repr(a.get(key, MISSING)), requested=repr(b.get(key, MISSING)))
             for key in differing_keys(recorded, requested)]

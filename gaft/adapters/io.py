@@ -31,6 +31,7 @@ from safetensors.torch import save as save_safetensors_bytes
 from gaft.adapters.base import Adapter
 from gaft.backbone import PRESETS, BackboneConfig
 from gaft.io import atomic_write
+from gaft.records import differences
 
 FORMAT = "gaft-adapter"
 VERSION = 1
@@ -130,20 +131,8 @@ def read_adapter_record(path: str | os.PathLike) -> dict[str, Any]:
     return _read(Path(path))[0]
 
 
-def _flat(value: Any, prefix: str = "") -> dict[str, Any]:
-    if isinstance(value, Mapping):
-        out: dict[str, Any] = {}
-        for key, item in value.items():
-            out.update(_flat(item, f"{prefix}{key}."))
-        return out
-    return {prefix[:-1]: list(value) if isinstance(value, tuple) else value}
-
-
 def _differences(saved: Mapping, wanted: Mapping) -> list[str]:
-    a, b = _flat(saved), _flat(wanted)
-    missing = "<not set>"
-    return [f"{key}: {a.get(key, missing)!r} in the file, {b.get(key, missing)!r} here"
-            for key in sorted(set(a) | set(b)) if a.get(key, missing) != b.get(key, missing)]
+    return differences(saved, wanted, "{key}: {recorded} in the file, {requested} here")
 
 
 def _adapter_spec(adapter: Adapter | Mapping[str, Any]) -> dict[str, Any]:

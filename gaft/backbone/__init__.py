@@ -34,6 +34,7 @@ from gaft.backbone.weights import (
     read_weights,
     resolve_weights_path,
 )
+from gaft.io import file_sha256
 
 __all__ = [
     "POS_EMBED_INTERPOLATIONS",
@@ -189,8 +190,4 @@ class BackboneConfig:
 
 def weights_sha256(path: str | Path) -> str:
     """sha256 of a weights file (of the tensor file inside a Hugging Face directory)."""
-    digest = hashlib.sha256()
-    with open(resolve_weights_path(path), "rb") as handle:
-        for chunk in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
+    return file_sha256(resolve_weights_path(path))

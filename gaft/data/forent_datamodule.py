@@ -38,8 +38,9 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, default_co
 from gaft.data.frame_prior import UNEXPECTED, compute_frame_prior
 from gaft.data.preprocess import normalize_rgb, preprocess
 from gaft.data.rgbd import MANIFEST, DatasetError, FrameError, TraversalSet
-from gaft.priors.cache import cache_record, differing_keys, prior_file, read_prior, read_record
+from gaft.priors.cache import cache_record, prior_file, read_prior, read_record
 from gaft.priors.variants import GeometricPrior, limit_blas_threads
+from gaft.records import differing_keys
 
 log = logging.getLogger(__name__)
 

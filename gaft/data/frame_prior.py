@@ -22,12 +22,12 @@ from gaft.priors.cache import (
     PRIOR_JSON,
     SUMMARY_JSON,
     cache_record,
-    differing_keys,
     prior_file,
     read_record,
     write_prior,
 )
 from gaft.priors.variants import GeometricPrior, PriorResult, limit_blas_threads
+from gaft.records import differing_keys
 
 PREVIEW_DIR = "previews"
 UNEXPECTED = "unexpected_error"  # reason of a frame that failed in a way no reader anticipated

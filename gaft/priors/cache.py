@@ -27,23 +27,6 @@ def cache_record(params: dict, size: int = 224, crop: int = 448) -> dict:
     return {"format": CACHE_FORMAT, "prior": dict(params), "preprocess": {"size": int(size), "crop": int(crop)}}
 
 
-def _flatten(record: dict, prefix: str = "") -> dict:
-    flat = {}
-    for key, value in record.items():
-        name = f"{prefix}{key}"
-        if isinstance(value, dict):
-            flat.update(_flatten(value, f"{name}."))
-        else:
-            flat[name] = value
-    return flat
-
-
-def differing_keys(old: dict, new: dict) -> list[str]:
-    """Dotted keys whose values differ between two records (missing on one side counts)."""
-    a, b = _flatten(old), _flatten(new)
-    return sorted(k for k in set(a) | set(b) if a.get(k, "<missing>") != b.get(k, "<missing>"))
-
-
 def read_record(out_dir: str | os.PathLike) -> dict | None:
     path = Path(out_dir) / PRIOR_JSON
     if not path.exists():
