@@ -147,7 +147,7 @@ def build_study(root: Path) -> Path:
         write_run(root, "vpt_deep", run, base=0.04, adapter_params=46_080, recall=0.012, precision=0.086)
     write_run(
         root,
-        "frozen",
+        "frozen_rollout",
         None,
         base=0.06,
         adapter_params=0,

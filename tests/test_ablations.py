@@ -118,4 +118,4 @@ def test_stage2_records_the_ablation_for_table3(tmp_path, one_thread):
     from gaft.modules.extractor import HazardFeatureExtractor
 
     with pytest.raises(ValueError, match="model.group and model.setting go together"):
-        HazardFeatureExtractor(backbone=backbone, group="rank")
+        HazardFeatureExtractor("gaft_qkv", backbone=backbone, group="rank")

@@ -99,6 +99,8 @@ def _lightning(chain: list[Path], kind: str, tiny: Path, adapter: Path):
         merged.update((yaml.safe_load(file.read_text()) or {}).get("model", {}).get("init_args", {}))
     if merged.get("require_adapter"):
         extra += ["--model.adapter", str(adapter), "--model.run", "0"]
+    if "method" not in merged and kind != "fit":
+        extra += ["--model.method", "gaft_test"]
     cli = lightning_cli([*configs, *extra], run=False)
     assert cli.model.backbone.embed_dim == 32  # the tiny override took
     assert Path(cli.datamodule.root) == root and cli.trainer is not None

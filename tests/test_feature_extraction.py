@@ -29,7 +29,8 @@ def _extractor(tmp_path, **kwargs):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RandomInitWarning)
         return HazardFeatureExtractor(
-            backbone=BackboneConfig(name="tiny", img_size=SIZE), **{"out_dir": str(tmp_path / "out"), **kwargs}
+            backbone=BackboneConfig(name="tiny", img_size=SIZE),
+            **{"method": "frozen_test", "out_dir": str(tmp_path / "out"), **kwargs}
         )
 
 
@@ -71,7 +72,7 @@ def test_predict_writes_features_equal_to_the_hand_computed_pooling(hazard_root,
     for p, table in tables.items():
         assert table.features.shape == (12 + 6 * 2, 32)
         np.testing.assert_allclose(table.features[rows], expected[p], rtol=1e-4, atol=1e-5)
-        assert table.meta["pooling"] == p and table.meta["method"] == "frozen" and table.meta["adapter_params"] == 0
+        assert table.meta["pooling"] == p and table.meta["method"] == "frozen_test" and table.meta["adapter_params"] == 0
         assert table.frame_id.tolist() == dm.rows.frame_id.tolist()
     # the three poolings are different features of the same tokens
     assert not np.allclose(tables["rollout"].features, tables["mean"].features, atol=1e-3)

@@ -144,15 +144,15 @@ def test_adapter_file_changes_features_and_is_recorded(first_run, hazard_root, t
     assert params > 0
     template = str(tmp_path / "gaft" / "{method}" / "run{run}")
     cli = lightning_cli(_args("gaft.yaml", hazard_root, Path(template), cache, "--model.adapter", str(file),
-                              "--model.run", "3", "--data.variants", "2"))
-    run_dir = tmp_path / "gaft" / "gaft_lora_qkv" / "run3"
+                              "--model.run", "3", "--data.variants", "2", "--model.method", "gaft_qkv"))
+    run_dir = tmp_path / "gaft" / "gaft_qkv" / "run3"
     assert cli.model.out_dir == run_dir and cli.model.images_forwarded == 30 + 12 * 2
     summary = json.loads((run_dir / "summary.json").read_text())
-    assert summary["method"] == "gaft_lora_qkv" and summary["run"] == 3 and summary["adapter_params"] == params
+    assert summary["method"] == "gaft_qkv" and summary["run"] == 3 and summary["adapter_params"] == params
     assert summary["adapter_file"] == str(file)
     adapted = load_features(run_dir / "features_rollout.npz")
     frozen = load_features(out / "features_rollout.npz")
-    assert adapted.meta["adapter_params"] == params and adapted.meta["method"] == "gaft_lora_qkv"
+    assert adapted.meta["adapter_params"] == params and adapted.meta["method"] == "gaft_qkv"
     orig = ~frozen.is_augmented  # originals come first in both files
     assert adapted.frame_id[:30].tolist() == frozen.frame_id[orig].tolist()
     assert np.abs(adapted.features[:30] - frozen.features[orig]).max() > 1e-3
@@ -164,4 +164,4 @@ def test_adapter_trained_on_another_backbone_is_refused(tmp_path):
     from gaft.adapters.io import AdapterMismatchError
 
     with pytest.raises(AdapterMismatchError, match="weights_sha256"):
-        HazardFeatureExtractor(backbone=BackboneConfig(name="tiny", img_size=SIZE), adapter=str(file))
+        HazardFeatureExtractor("gaft_test", backbone=BackboneConfig(name="tiny", img_size=SIZE), adapter=str(file))

@@ -85,13 +85,12 @@ def test_setup_runs_once_and_items_follow_the_documented_pipeline(tmp_path):
     np.testing.assert_array_equal(first[1]["image"].numpy(), original)
 
 
-def test_metadata_only_serves_indices_and_loader_covers_every_row(tmp_path):
+def test_loader_covers_every_row_in_order(tmp_path):
     root = make_hazard_set(tmp_path / "hz", positives={"log": 2, "protrusion": 2}, normals=3)
     dm = HazardDataModule(str(root), variants=2, batch_size=4)
     dm.setup("test")
-    dm.metadata_only = True
     batches = list(dm.test_dataloader())
-    assert all(set(b) == {"index"} for b in batches)
+    assert all(set(b) == {"index", "image"} for b in batches)
     assert np.concatenate([b["index"].numpy() for b in batches]).tolist() == list(range(7 + 4 * 2))
 
 

@@ -132,13 +132,13 @@ def test_report_markdown_figure_and_json(report):
 
 
 def test_cli_report_and_missing_reference(tmp_path, capsys):
-    write_run(tmp_path / "runs", "frozen", None, base=0.06)
+    write_run(tmp_path / "runs", "frozen_rollout", None, base=0.06)
     write_run(tmp_path / "runs", "sup_lora_qkv", 0, base=0.01, adapter_params=589_824)
     assert main(["report", str(tmp_path / "runs"), "--out", str(tmp_path / "out"), "--draws", "100"]) == 0
     captured = capsys.readouterr()
     assert "reference method 'gaft_qkv_mlp' is not among the runs" in captured.err
     assert (tmp_path / "out" / "figure2.png").stat().st_size > 10_000
-    assert main(["report", str(tmp_path / "runs"), "--out", str(tmp_path / "out2"), "--reference", "frozen",
+    assert main(["report", str(tmp_path / "runs"), "--out", str(tmp_path / "out2"), "--reference", "frozen_rollout",
                  "--draws", "100"]) == 0  # fmt: skip
     paired = _csv(tmp_path / "out2" / "paired.csv")
     assert [r["b"] for r in paired] == ["sup_lora_qkv"] and float(paired[0]["delta_f2"]) == pytest.approx(0.05)

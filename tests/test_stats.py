@@ -179,9 +179,9 @@ def test_bootstrap_of_ten_thousand_draws_is_fast():
 
 def test_load_runs_reads_the_run_directory_contract(tmp_path):
     write_run(tmp_path, "gaft_qkv_mlp", 0, base=0.3)
-    write_run(tmp_path, "frozen", None, base=0.06)
+    write_run(tmp_path, "frozen_rollout", None, base=0.06)
     ev = load_runs([tmp_path])
-    assert sorted(ev.labels()) == ["frozen_rollout", "gaft_qkv_mlp"]  # "frozen" is an alias
+    assert sorted(ev.labels()) == ["frozen_rollout", "gaft_qkv_mlp"]
     assert len(ev) == 16
     assert set(ev.run[ev.label == "frozen_rollout"]) == {NO_RUN}
 

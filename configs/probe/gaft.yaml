@@ -1,10 +1,10 @@
 # Stage 2 of GAFT (Table 1 "GAFT QKV", "GAFT QKV+MLP"): DINOv2 ViT-S/14 with the adapter file of one Stage-1
 # run, patch tokens pooled by attention rollout, affine focal-loss probe, 50 repetitions of LOSO. The method
-# name defaults to gaft_<adapter name> (e.g. gaft_lora_qkv_mlp) and `run` pairs it with other methods:
+# name is required (the report's tables are keyed by it) and `run` pairs it with other methods:
 #
 #   gaft test --config configs/probe/gaft.yaml --data.root HAZARD_DIR \
-#             --model.backbone.weights dinov2_vits14_pretrain.pth \
-#             --model.adapter runs/gaft_qkv_mlp/seed3/adapter.safetensors --model.run 3
+#             --model.backbone.weights dinov2_vits14_pretrain.pth --model.method gaft_qkv_mlp \
+#             --model.adapter runs/gaft_qkv_mlp/version_0/checkpoints/best.adapter.safetensors --model.run 3
 trainer:
   accelerator: auto
   devices: 1
@@ -22,7 +22,7 @@ model:
     adapter: null  # --model.adapter FILE.safetensors (required)
     require_adapter: true
     pooling: [rollout, mean, cls]
-    method: null  # gaft_<adapter name>
+    # method: required, e.g. --model.method gaft_qkv_mlp (the report's tables are keyed by it)
     run: null  # --model.run N: the Stage-1 seed
     out_dir: runs/probe/{method}/run{run}
     cache_dir: runs/cache/features

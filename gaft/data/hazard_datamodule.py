@@ -84,7 +84,7 @@ def manifest_fingerprint(manifest: HazardManifest) -> str:
 
 
 class HazardDataset(Dataset):
-    """Rows of a hazard set; ``metadata_only`` serves indices without reading any image."""
+    """Rows of a hazard set: ``image`` [3, S, S] normalised and ``index`` (the row, for gathering)."""
 
     def __init__(
         self,
@@ -101,7 +101,6 @@ class HazardDataset(Dataset):
         self.augment_config = augment_config or AugmentConfig()
         self.size = size
         self.crop = crop
-        self.metadata_only = False
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -116,10 +115,8 @@ class HazardDataset(Dataset):
         return preprocess(rgb=rgb, size=self.size, crop=self.crop).rgb
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
-        item = {"index": torch.tensor(index, dtype=torch.long)}
-        if not self.metadata_only:
-            item["image"] = torch.from_numpy(normalize_rgb(self.image(index)))  # [3, size, size]
-        return item
+        return {"index": torch.tensor(index, dtype=torch.long),
+                "image": torch.from_numpy(normalize_rgb(self.image(index)))}  # [3, size, size]
 
 
 class HazardDataModule(pl.LightningDataModule):
@@ -179,15 +176,6 @@ class HazardDataModule(pl.LightningDataModule):
         if self.dataset is None:
             raise RuntimeError("HazardDataModule.setup() has not run yet")
         return self.dataset
-
-    @property
-    def metadata_only(self) -> bool:
-        """Serve row indices without images (set when every feature is already cached)."""
-        return self._require().metadata_only
-
-    @metadata_only.setter
-    def metadata_only(self, flag: bool) -> None:
-        self._require().metadata_only = bool(flag)
 
     def fingerprint(self) -> str:
         """sha256 of the manifest and its files (see :func:`manifest_fingerprint`)."""

@@ -29,18 +29,12 @@ from gaft.evaluation.schema import (
 METRIC_COLUMNS = tuple(c for c in RESULT_COLUMNS if c not in TEXT_COLUMNS and c not in ("repetition", "direction"))
 SUMMARY_KEYS = ("method", "run", "adapter_params", "protocol", "references")
 # names other commands default to (gaft test names a run gaft_<adapter registry name>)
-METHOD_ALIASES = {"frozen": "frozen_rollout", "gaft_lora_qkv": "gaft_qkv", "gaft_lora_qkv_mlp": "gaft_qkv_mlp"}
 POOLING_CONTROLS = ("frozen_cls", "frozen_mean")
 REFERENCE_KEYS = ("prevalence", "stratified_random_f2", "always_hazard_f2")
 
 
 class RunDirectoryError(ValueError):
     """A run directory is missing a file, a column or a key, or holds a malformed value."""
-
-
-def canonical_method(name: str) -> str:
-    """Resolve method aliases (``frozen`` is ``frozen_rollout``)."""
-    return METHOD_ALIASES.get(name, name)
 
 
 def find_run_dirs(paths: Iterable[str | Path]) -> list[Path]:
@@ -81,7 +75,7 @@ def read_summary(path: Path) -> RunInfo:
     group, setting = summary.get("group"), summary.get("setting")
     if (group is None) != (setting is None):
         raise RunDirectoryError(f"{file}: keys 'group' and 'setting' go together (got {group!r}, {setting!r})")
-    method = canonical_method(summary["method"])
+    method = summary["method"]
     # frozen CLS and mean pooling are controls of Table 3; frozen rollout is Table 1's frozen row
     default_table = "table3" if group is not None or method in POOLING_CONTROLS else "table1"
     table = summary.get("table") or default_table

@@ -34,13 +34,14 @@ class HazardFeatureExtractor(pl.LightningModule):
     """Frozen (optionally adapted) backbone → pooled features of every hazard row.
 
     Args:
+        method: method name in the outputs and the report (``frozen_rollout``, ``gaft_qkv_mlp``, ...); required,
+            since the report's tables are keyed by it.
         backbone: the backbone (``--model.backbone.weights FILE`` for DINOv2's weights).
         adapter: adapter file of Stage 1 (``.safetensors`` from :func:`gaft.adapters.io.save_adapter`);
             ``None`` evaluates the frozen backbone.
         pooling: pooling(s) to extract and cache (``rollout``, ``mean``, ``cls``); the first is the
             primary one the protocol runs on.
         protocol: protocol settings (repetitions, seed, folds, beta, normal_split_by, chunk, probe).
-        method: method name in the outputs; default ``frozen`` without adapter, else ``gaft_<adapter>``.
         run: Stage-1 run index (seed) of the adapter, recorded for pairing; ``None`` for frozen.
         out_dir: output folder; may use ``{method}``, ``{run}`` and ``{pooling}`` (the primary pooling).
         cache_dir: feature cache folder; ``None`` computes the features every time.
@@ -52,11 +53,11 @@ class HazardFeatureExtractor(pl.LightningModule):
 
     def __init__(
         self,
+        method: str,
         backbone: BackboneConfig | None = None,
         adapter: str | None = None,
         pooling: list[str] | str = DEFAULT_POOLING,
         protocol: ProtocolConfig | None = None,
-        method: str | None = None,
         run: int | None = None,
         out_dir: str = "runs/probe/{method}",
         cache_dir: str | None = None,
@@ -65,6 +66,9 @@ class HazardFeatureExtractor(pl.LightningModule):
         setting: str | int | float | None = None,
     ) -> None:
         super().__init__()
+        if not isinstance(method, str) or not method:
+            raise ValueError(f"model.method must name the evaluated method (e.g. gaft_qkv_mlp), got {method!r}")
+        self.method = method
         if (group is None) != (setting is None):
             raise ValueError(f"model.group and model.setting go together (Table 3 row), got {group!r} and {setting!r}")
         self.ablation = {} if group is None else {"group": str(group), "setting": str(setting)}
@@ -86,15 +90,12 @@ class HazardFeatureExtractor(pl.LightningModule):
             self.adapter = None
             self.backbone = self.backbone_config.build()
             self.adapter_params = 0
-            self.method = method or "frozen"
         else:
             from gaft.adapters.io import load_adapter
 
             self.adapter = load_adapter(adapter, self.backbone_config)
             self.backbone = self.adapter.backbone
             self.adapter_params = int(self.adapter.num_parameters())
-            spec = self.adapter.config()
-            self.method = method or f"gaft_{spec.get('name') or spec['class_path'].rsplit('.', 1)[-1]}"
         self.backbone.requires_grad_(False)
         self.backbone.eval()
         self.out_dir = self._format_out_dir(out_dir)

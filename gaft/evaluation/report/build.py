@@ -33,7 +33,7 @@ from gaft.evaluation.report.tables import (
     table3_markdown,
 )
 from gaft.evaluation.report.text import checked_references, collect_notes, protocol_text, report_markdown
-from gaft.evaluation.runs import canonical_method, load_runs
+from gaft.evaluation.runs import load_runs
 from gaft.io import atomic_write
 
 
@@ -63,7 +63,6 @@ def build_report(
         run_dirs = [run_dirs]
     if draws < 1:
         raise ValueError(f"draws must be at least 1, got {draws}")
-    reference = canonical_method(reference)
     out = Path(out_dir)
     evaluations = load_runs(run_dirs)
     report_notes: list[str] = []
