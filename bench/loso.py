@@ -1,4 +1,4 @@
-"""Benchmark of the repeated-LOSO protocol on paper-sized random features (SPEC §9).
+"""Benchmark of the repeated-LOSO protocol on paper-sized random features (docs/method.md §9).
 
 2,941 originals (124 positives: 67 log, 57 protrusion; 2,817 normals) + 20 variants per positive
 (2,480), 384-d. Times the batched protocol (all probes of a chunk of repetitions in one

@@ -1,4 +1,4 @@
-"""Throughput of the geometric prior M* (SPEC §4) on 480x640 depth frames.
+"""Throughput of the geometric prior M* (docs/method.md §4) on 480x640 depth frames.
 
 Measured: shared preprocessing (crop, nearest resize, intrinsics), RANSAC ground plane, signed
 height and Eq. 1; not measured: file reading. Frames are generated here (a pitched camera over flat

@@ -1,7 +1,7 @@
 """The pinhole camera of every image gaft reads or makes, and the crop box of the shared preprocessing.
 
 OpenCV axes (x right, y down, z forward); pixel centres at integer coordinates, so pixel (u, v) looks
-along ((u - cx)/fx, (v - cy)/fy, 1). The preprocessing (SPEC §3) cuts the bottom-centre square of side
+along ((u - cx)/fx, (v - cy)/fy, 1). The preprocessing (docs/method.md §3) cuts the bottom-centre square of side
 c = min(crop, H, W) at x0 = (W - c) // 2, y0 = H - c and resizes it to ``size``; the camera of the
 result is :meth:`Camera.crop_resize` of the source camera.
 """

@@ -42,7 +42,7 @@ def _trainer():
 
 
 def _by_hand(model: HazardFeatureExtractor, images: torch.Tensor) -> dict[str, np.ndarray]:
-    """SPEC §6 and §9 written out: full rollout product, CLS row, normalised weights, weighted token sum."""
+    """docs/method.md §6 and §9 written out: full rollout product, CLS row, normalised weights, weighted token sum."""
     with torch.no_grad():
         out = model.backbone(images, return_attention=True)
         n = out.attentions[0].shape[-1]
@@ -72,7 +72,8 @@ def test_predict_writes_features_equal_to_the_hand_computed_pooling(hazard_root,
     for p, table in tables.items():
         assert table.features.shape == (12 + 6 * 2, 32)
         np.testing.assert_allclose(table.features[rows], expected[p], rtol=1e-4, atol=1e-5)
-        assert table.meta["pooling"] == p and table.meta["method"] == "frozen_test" and table.meta["adapter_params"] == 0
+        assert table.meta["pooling"] == p and table.meta["method"] == "frozen_test"
+        assert table.meta["adapter_params"] == 0
         assert table.frame_id.tolist() == dm.rows.frame_id.tolist()
     # the three poolings are different features of the same tokens
     assert not np.allclose(tables["rollout"].features, tables["mean"].features, atol=1e-3)

@@ -92,7 +92,7 @@ def test_trivial_references():
     pi = 1 / 24
     assert stratified_random_fbeta(pi) == pi
     assert always_positive_fbeta(pi) == pytest.approx(5 * pi / (4 * pi + 1))
-    assert always_positive_fbeta(pi) == pytest.approx(0.17857, abs=1e-5)  # SPEC: ≈ 0.179 at 1:23
+    assert always_positive_fbeta(pi) == pytest.approx(0.17857, abs=1e-5)  # docs/method.md §9.6: ≈ 0.179 at 1:23
     # always-hazard through the counts: every test frame predicted positive
     labels = np.array([1] * 5 + [0] * 115)
     c = confusion(np.zeros(120), labels, 0.0)

@@ -1,4 +1,7 @@
-"""Supervised PEFT baselines (SPEC §10): the module, per-split protocol evaluation, ``gaft supervised`` end to end."""
+"""Supervised PEFT baselines (docs/method.md §10).
+
+The module, per-split protocol evaluation, ``gaft supervised`` end to end.
+"""
 
 import csv
 import json

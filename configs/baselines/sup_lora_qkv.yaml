@@ -1,4 +1,4 @@
-# Sup-LoRA QKV (SPEC §10, Tables 1-2): LoRA r = 32, alpha = 0.5 on each block's fused attn.qkv (589,824
+# Sup-LoRA QKV (docs/method.md §10, Tables 1-2): LoRA r = 32, alpha = 0.5 on each block's fused attn.qkv (589,824
 # parameters), trained end to end with an affine head on hazard labels only (no Stage 1 geometry), focal loss
 # (alpha 0.75, gamma 2), AdamW lr 5e-4, 10 epochs, batch 32, on each (repetition, direction)'s outer training
 # set (originals + 20 variants per positive); then frozen and evaluated by the Stage 2 protocol (rollout
@@ -10,7 +10,7 @@
 #
 # Costs 2 x 50 trainings per seed; retrain_every_repetition: false trains 2 (one per direction, on
 # repetition 0) but then later test normals were seen in training (noted in summary.json).
-# bf16-mixed is used on a GPU; on a machine without one, gaft runs fp32 (SPEC §8).
+# bf16-mixed is used on a GPU; on a machine without one, gaft runs fp32 (docs/method.md §8).
 method: sup_lora_qkv
 seed: 0
 out_dir: runs/baselines/{method}/run{run}

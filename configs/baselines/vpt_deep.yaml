@@ -1,4 +1,4 @@
-# VPT (deep) (SPEC §10, Tables 1-2): 10 prompt tokens per block (46,080 parameters), trained end to end with
+# VPT (deep) (docs/method.md §10, Tables 1-2): 10 prompt tokens per block (46,080 parameters), trained end to end with
 # an affine head on hazard labels only (no Stage 1 geometry), focal loss (alpha 0.75, gamma 2), AdamW lr 5e-4,
 # 10 epochs, batch 32, on each (repetition, direction)'s outer training set (originals + 20 variants per
 # positive); then frozen and evaluated by the Stage 2 protocol (rollout pooling, new probe, inner-CV
@@ -10,7 +10,7 @@
 #
 # Costs 2 x 50 trainings per seed; retrain_every_repetition: false trains 2 (one per direction, on
 # repetition 0) but then later test normals were seen in training (noted in summary.json).
-# bf16-mixed is used on a GPU; on a machine without one, gaft runs fp32 (SPEC §8).
+# bf16-mixed is used on a GPU; on a machine without one, gaft runs fp32 (docs/method.md §8).
 method: vpt_deep
 seed: 0
 out_dir: runs/baselines/{method}/run{run}

@@ -1,10 +1,10 @@
-# GAFT QKV+MLP: the paper's reported configuration (SPEC §7-§8): LoRA r = 32, alpha = 0.5 on attn.qkv,
+# GAFT QKV+MLP: the paper's reported configuration (docs/method.md §7-§8): LoRA r = 32, alpha = 0.5 on attn.qkv,
 # mlp.fc1 and mlp.fc2 of a frozen DINOv2 ViT-S/14; L = L_geo + 0.05 L_KL; AdamW 5e-4, wd 0.01, cosine with
 # 5% warm-up; batch 32, 10 epochs; 5% of sequences held out; best checkpoint by val/loss.
 #
 #   gaft fit --config configs/gaft/qkv_mlp.yaml --data.root DIR --model.backbone.weights FILE --seed_everything 3
 #
-# bf16-mixed is used on a GPU; on a machine without one, gaft runs fp32 (SPEC §8).
+# bf16-mixed is used on a GPU; on a machine without one, gaft runs fp32 (docs/method.md §8).
 seed_everything: 0
 trainer:
   accelerator: auto

@@ -1,4 +1,4 @@
-"""Adapters (SPEC §7), one file each; importing this package registers the built-ins in ``ADAPTERS``.
+"""Adapters (docs/method.md §7), one file each; importing this package registers the built-ins in ``ADAPTERS``.
 
 ``ADAPTERS.build({"name": "lora_qkv", "init_args": {"r": 16}}).inject(backbone)`` freezes the backbone,
 adds the adapter in place and returns the controller (see :class:`gaft.adapters.base.Adapter`).

@@ -1,4 +1,4 @@
-"""``adaptformer``: a parallel bottleneck beside each block's MLP (SPEC §7).
+"""``adaptformer``: a parallel bottleneck beside each block's MLP (docs/method.md §7).
 
 mlp(x) + s·up(relu(down(x))), with x the MLP's input (after ``norm2``); the sum then passes the block's
 LayerScale ``ls2`` like the MLP output it sits beside. Down: Kaiming-uniform (a = √5), up and both

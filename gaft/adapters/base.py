@@ -1,4 +1,4 @@
-"""The common adapter controller (SPEC §7), peft style.
+"""The common adapter controller (docs/method.md §7), peft style.
 
 An :class:`Adapter` is a plain Python object, not an ``nn.Module``. ``inject(backbone)`` asks the
 subclass for its layers (:meth:`Adapter.build_layers`: module path → new module), puts each into the

@@ -1,4 +1,4 @@
-"""LoRA: the shared layer and adapter behind ``lora_qkv`` and ``lora_qkv_mlp`` (SPEC §7).
+"""LoRA: the shared layer and adapter behind ``lora_qkv`` and ``lora_qkv_mlp`` (docs/method.md §7).
 
 y = W x + b + α·B A x, A ``[r, in]`` Kaiming-uniform (a = √5), B ``[out, r]`` zeros, so a fresh
 adapter is the frozen model. ``alpha_mode: absolute`` uses α as given (the paper's 0.5);

@@ -1,4 +1,4 @@
-"""``vpt_deep``: deep visual prompt tuning (SPEC §7).
+"""``vpt_deep``: deep visual prompt tuning (docs/method.md §7).
 
 Each block gets its own ``num_prompts`` learnable tokens, inserted right after CLS and replaced at
 every block (the previous block's prompt outputs are dropped). They enter through the backbone's

@@ -1,4 +1,4 @@
-"""DINOv2 backbone: ViT module, weight formats, attention rollout (SPEC §5-§6).
+"""DINOv2 backbone: ViT module, weight formats, attention rollout (docs/method.md §5-§6).
 
 ``BackboneConfig`` is the config-facing description (``backbone: {name: tiny}``,
 ``--model.backbone.weights FILE``); ``build_backbone`` turns a preset name, an optional weights file

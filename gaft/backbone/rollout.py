@@ -1,4 +1,4 @@
-"""Attention rollout (paper Eq. 2, SPEC §6), batched and differentiable.
+"""Attention rollout (paper Eq. 2, docs/method.md §6), batched and differentiable.
 
 Per block, Ã_l = rownorm(0.5·A_l + 0.5·I); the rollout is Ã_L ··· Ã_1 (newest block on the left) and
 only its CLS row is read. The CLS row of a product is e_0ᵀ Ã_L Ã_{L-1} ··· Ã_1, so a row vector

@@ -1,4 +1,4 @@
-"""DINOv2 Vision Transformer as a plain ``nn.Module`` (SPEC §5).
+"""DINOv2 Vision Transformer as a plain ``nn.Module`` (docs/method.md §5).
 
 Submodule names follow the original DINOv2 release (``cls_token``, ``pos_embed``, ``mask_token``,
 ``patch_embed.proj``, ``blocks.N.{norm1,attn.qkv,attn.proj,ls1.gamma,norm2,mlp.fc1,mlp.fc2,ls2.gamma}``,

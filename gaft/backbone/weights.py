@@ -1,4 +1,4 @@
-"""Backbone weight files: reading, format detection and conversion to gaft's names (SPEC §5).
+"""Backbone weight files: reading, format detection and conversion to gaft's names (docs/method.md §5).
 
 Key mapping lives in one pure function, :func:`convert_state_dict` (timm's ``checkpoint_filter_fn``
 idea). Accepted layouts:

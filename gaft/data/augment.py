@@ -1,4 +1,4 @@
-"""Fixed augmented variants of positive hazard frames (SPEC §9), OpenCV/NumPy only.
+"""Fixed augmented variants of positive hazard frames (docs/method.md §9), OpenCV/NumPy only.
 
 Each positive frame gets ``variants`` (20) fixed variants. Variant v of frame f is a deterministic
 function of (seed, f, v): its parameters come from a generator seeded by a stable hash, so the cached
@@ -25,7 +25,7 @@ import numpy as np
 
 @dataclass(frozen=True)
 class AugmentConfig:
-    """Ranges of the positive-frame augmentation (defaults: SPEC §9)."""
+    """Ranges of the positive-frame augmentation (defaults: docs/method.md §9)."""
 
     variants: int = 20
     flip_p: float = 0.5

@@ -1,6 +1,6 @@
 """Stage 1 data: RGB-D traversal frames with their geometric prior, as a LightningDataModule.
 
-Each item is one frame after the shared preprocessing (SPEC §3) with its prior (SPEC §4)::
+Each item is one frame after the shared preprocessing (docs/method.md §3) with its prior (docs/method.md §4)::
 
     {"image": [3, S, S] float32 normalised RGB, "prior": [S, S] M*, "valid": [S, S] W_valid,
      "ok": bool, "has_image": bool, "frame_id": str, "reason": str}
@@ -144,7 +144,7 @@ class TraversalDataset(Dataset):
                 reason = "" if valid.any() else PRIOR_FAILED
         except FrameError as exc:
             return self._empty(frame_id, exc.reason)
-        except Exception as exc:  # a frame no reader anticipated is counted, not fatal (SPEC §4)
+        except Exception as exc:  # a frame no reader anticipated is counted, not fatal (docs/method.md §4)
             warnings.warn(f"{self.traversal.location(index)}: {type(exc).__name__}: {exc}", stacklevel=1)
             return self._empty(frame_id, UNEXPECTED)
         ok = not reason
@@ -178,7 +178,7 @@ class ForEntDataModule(pl.LightningDataModule):
         prior_cache: output folder of ``gaft prior`` to read M* from; ``None`` computes it in the workers.
         shuffle_seed: seed of the training order; ``None`` takes ``--seed_everything`` (0 without it).
         num_workers: loader processes.
-        size, crop: preprocessing (SPEC §3); ``size`` must equal the backbone's image size.
+        size, crop: preprocessing (docs/method.md §3); ``size`` must equal the backbone's image size.
         manifest: manifest file name inside ``root``.
         pin_memory: pin host memory (for GPU runs).
     """

@@ -1,4 +1,4 @@
-"""Frame → prior: read an RGB-D frame, run the shared preprocessing, then a prior variant (SPEC §3, §4).
+"""Frame → prior: read an RGB-D frame, run the shared preprocessing, then a prior variant (docs/method.md §3, §4).
 
 :func:`compute_frame_prior` is the one path from a frame of a :class:`TraversalSet` to M* and W_valid;
 the Stage 1 loader workers call it, and so does :func:`compute_priors`, the resumable job behind

@@ -1,4 +1,6 @@
-"""The Stage-2 hazard set (SPEC §2.2): ``ROOT/manifest.csv`` with ``path,label,scenario[,sequence][,frame_id]``.
+"""The Stage-2 hazard set (docs/method.md §2.2).
+
+``ROOT/manifest.csv`` with ``path,label,scenario[,sequence][,frame_id]``.
 
 :meth:`HazardManifest.load` validates the whole manifest before any compute and raises one
 :class:`ManifestError` that lists every problem with its file and line.

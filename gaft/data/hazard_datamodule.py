@@ -46,7 +46,7 @@ class HazardRows:
 
 
 def hazard_rows(manifest: HazardManifest, variants: int) -> HazardRows:
-    """Rows of ``manifest`` plus ``variants`` variants of every positive (SPEC §9: positives only)."""
+    """Rows of ``manifest`` plus ``variants`` variants of every positive (docs/method.md §9: positives only)."""
     n = len(manifest)
     label = manifest.labels  # [n]
     frame_id = np.array([r.frame_id for r in manifest.rows], dtype=str)
@@ -120,13 +120,13 @@ class HazardDataset(Dataset):
 
 
 class HazardDataModule(pl.LightningDataModule):
-    """Hazard set (SPEC §2.2) for the test and predict loops: originals and variants of positives.
+    """Hazard set (docs/method.md §2.2) for the test and predict loops: originals and variants of positives.
 
     Args:
         root: folder with ``manifest.csv`` (``path,label,scenario[,sequence][,frame_id]``).
         batch_size: images per batch.
         num_workers: DataLoader worker processes.
-        variants: augmented variants per positive frame (SPEC §9: 20).
+        variants: augmented variants per positive frame (docs/method.md §9: 20).
         augment_seed: seed of the variants; variant ``v`` of frame ``f`` depends on (seed, f, v) only.
         size: side of the preprocessed image (must equal the backbone's ``img_size``).
         crop: largest side of the bottom-centre square crop.

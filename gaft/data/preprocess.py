@@ -1,4 +1,4 @@
-"""The one preprocessing function of both stages (SPEC §3).
+"""The one preprocessing function of both stages (docs/method.md §3).
 
 Bottom-centre square crop of side c = min(crop, H, W) at x0 = (W - c) / 2, y0 = H - c, resized to
 ``size``: RGB with area interpolation, depth with nearest neighbour so that invalid zeros are never

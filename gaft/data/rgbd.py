@@ -1,4 +1,4 @@
-"""RGB-D traversal sets (SPEC §2.1): manifest, camera files, depth and RGB reading.
+"""RGB-D traversal sets (docs/method.md §2.1): manifest, camera files, depth and RGB reading.
 
 Layout::
 

@@ -1,4 +1,4 @@
-"""On-disk cache of Stage-2 feature tables (SPEC §9: features are computed once per backbone).
+"""On-disk cache of Stage-2 feature tables (docs/method.md §9: features are computed once per backbone).
 
 An entry is keyed by the sha256 of a JSON record of everything the features depend on: the
 backbone (weights hash, preset, working size), the adapter file (its sha256, or ``"none"``), the

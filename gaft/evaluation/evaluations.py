@@ -1,4 +1,4 @@
-"""The tidy table of evaluations that statistics and reports work on (SPEC §11).
+"""The tidy table of evaluations that statistics and reports work on (docs/method.md §11).
 
 One row per evaluation (run directory × repetition × direction). Every row belongs to an *entry*: a
 method, or a method under one ablation setting (``gaft_qkv[beta_kl=0.001]``), and to a run (a Stage-1

@@ -15,7 +15,7 @@ key                       dtype/shape meaning
 ``meta_json`` (optional)  str []      JSON object: e.g. ``method``, ``run``, ``pooling``, ``adapter_params``, ``notes``
 ========================  ==========  ======================================================
 
-Variants exist only for positives (SPEC §9) and carry their source's label and scenario.
+Variants exist only for positives (docs/method.md §9) and carry their source's label and scenario.
 """
 
 from __future__ import annotations
@@ -122,7 +122,7 @@ class FeatureTable:
             problems.append(f"key 'source' must equal 'frame_id' for originals; differs in {differs}")
         if (self.is_augmented & ~pos).any():
             problems.append(
-                f"key 'is_augmented': variants exist only for positives (SPEC §9); normals in "
+                f"key 'is_augmented': variants exist only for positives (docs/method.md §9); normals in "
                 f"{_rows(self.is_augmented & ~pos, fid)}"
             )
         aug_rows = np.flatnonzero(self.is_augmented)

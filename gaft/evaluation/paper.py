@@ -1,4 +1,4 @@
-"""The GAFT paper's reported figures, shown beside ours in reports (SPEC §11).
+"""The GAFT paper's reported figures, shown beside ours in reports (docs/method.md §11).
 
 Values are transcribed from the paper's Tables 1-3 and its text (paired ΔF2, within-run SD). They are
 keyed by gaft's method names; Table 3 rows are keyed by (method, group, setting).

@@ -1,4 +1,4 @@
-"""The repeated-LOSO hazard protocol on cached features (SPEC §9).
+"""The repeated-LOSO hazard protocol on cached features (docs/method.md §9).
 
 For every repetition and direction (:mod:`gaft.evaluation.splits`): train one probe per inner fold
 and score that fold's held-out originals; choose the F_β-optimal threshold on the pooled out-of-fold
@@ -6,7 +6,7 @@ scores; refit the probe on the whole outer training set; apply it with that thre
 All probes of a chunk of repetitions (inner and outer, every direction) are trained by one call of
 :func:`gaft.heads.probe.fit_probes`.
 
-A method whose backbone is trained inside the protocol (the supervised baselines of SPEC §10) has one
+A method whose backbone is trained inside the protocol (the supervised baselines of docs/method.md §10) has one
 feature table per (repetition, direction): ``run_protocol(frames, out, config, meta, features_for=fn)`` asks
 ``fn(repetition, direction)`` for that table, only for pairs not yet in ``results.csv``, and evaluates
 each pair on its own (a chunk of one split), with the same splits, threshold rule and files.

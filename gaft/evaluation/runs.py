@@ -1,4 +1,4 @@
-"""Run directories into one :class:`~gaft.evaluation.evaluations.Evaluations` table (SPEC §11).
+"""Run directories into one :class:`~gaft.evaluation.evaluations.Evaluations` table (docs/method.md §11).
 
 A run directory holds ``results.csv`` (one row per repetition × direction) and ``summary.json``
 (:mod:`gaft.evaluation.schema`). :func:`load_runs` finds every run directory below some paths, checks

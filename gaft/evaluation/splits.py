@@ -1,4 +1,4 @@
-"""Repeated leave-one-scenario-out splits (SPEC §9): one generator for every method.
+"""Repeated leave-one-scenario-out splits (docs/method.md §9): one generator for every method.
 
 A split depends only on the frames of the hazard set and on (protocol seed, repetition, direction),
 never on a method or on the order in which a feature file lists its rows: the normal partition is

@@ -1,4 +1,4 @@
-"""Statistics of evaluations (SPEC §11): run and method summaries, paired ΔF2, hierarchical bootstrap.
+"""Statistics of evaluations (docs/method.md §11): run and method summaries, paired ΔF2, hierarchical bootstrap.
 
 Pure functions of an :class:`~gaft.evaluation.evaluations.Evaluations` table (or of plain arrays);
 reading run directories is :mod:`gaft.evaluation.runs`' job.

@@ -1,4 +1,4 @@
-"""Binary focal loss on logits (Lin et al. 2017), α for positives, as the Stage-2 probe uses it (SPEC §9).
+"""Binary focal loss on logits (Lin et al. 2017), α for positives, as the Stage-2 probe uses it (docs/method.md §9).
 
 ℓ = −α_t (1 − p_t)^γ log p_t with p_t = σ(s·z), s = +1 for positives and −1 for negatives,
 α_t = α for positives and 1 − α for negatives. Written with log-sigmoid so that large |z| neither

@@ -1,4 +1,4 @@
-"""Pooling of final-normed ViT tokens into one feature per image (SPEC §9).
+"""Pooling of final-normed ViT tokens into one feature per image (docs/method.md §9).
 
 ``rollout`` is GAFT's feature, h = Σ_p (a_p / Σ_q a_q) t_p with the raw CLS-to-patch rollout weights
 a; ``mean`` and ``cls`` are the pooling controls of Table 3.

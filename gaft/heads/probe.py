@@ -1,4 +1,4 @@
-"""The Stage-2 hazard probe (SPEC §9): standardisation + affine D → 1, focal loss, full-batch AdamW.
+"""The Stage-2 hazard probe (docs/method.md §9): standardisation + affine D → 1, focal loss, full-batch AdamW.
 
 Two implementations of one algorithm:
 
@@ -33,7 +33,7 @@ ArrayLike = np.ndarray | torch.Tensor | Sequence
 
 @dataclass(frozen=True)
 class ProbeConfig:
-    """Probe training settings (defaults: SPEC §9). ``weight_decay`` applies to the weights, not the bias."""
+    """Probe training settings (defaults: docs/method.md §9). ``weight_decay`` applies to the weights, not the bias."""
 
     lr: float = 1e-2
     steps: int = 300

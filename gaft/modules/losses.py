@@ -1,4 +1,4 @@
-"""Stage 1 objective (paper Eqs. 3-5, SPEC §8) and its learning-rate schedule, as pure functions.
+"""Stage 1 objective (paper Eqs. 3-5, docs/method.md §8) and its learning-rate schedule, as pure functions.
 
 Nothing here knows Lightning, so the maths is testable on hand-made tensors:
 

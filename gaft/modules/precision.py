@@ -1,4 +1,4 @@
-"""SPEC §8: ``bf16-mixed`` on a GPU, fp32 on the CPU, so that one config file serves both."""
+"""docs/method.md §8: ``bf16-mixed`` on a GPU, fp32 on the CPU, so that one config file serves both."""
 
 from __future__ import annotations
 

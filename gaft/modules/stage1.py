@@ -1,4 +1,4 @@
-"""Stage 1, geo-anchored adaptation (SPEC §8): LoRA-style adapters trained so that the rollout R matches M*.
+"""Stage 1, geo-anchored adaptation (docs/method.md §8): LoRA-style adapters trained so that the rollout R matches M*.
 
 L = L_geo + β_kl·L_KL. The frozen reference is the same backbone with its adapters switched off, run
 under ``no_grad`` with fused attention; the adapted pass returns the per-block attention for the
@@ -124,8 +124,9 @@ class GeoAnchoredAdaptation(pl.LightningModule):
     def compute_losses(self, batch: dict[str, Any]) -> dict[str, Tensor]:
         """``loss``, ``loss_geo``, ``loss_kl``, ``geo_images`` of a batch, and ``R [B, H, W]``.
 
-        Frames with ``ok = False`` (failed prior, unreadable files) are left out of L_geo (SPEC §4); L_KL needs
-        only the image, so it leaves out just the frames whose files could not be read (``has_image = False``).
+        Frames with ``ok = False`` (failed prior, unreadable files) are left out of L_geo (docs/method.md §4);
+        L_KL needs only the image, so it leaves out just the frames whose files could not be read
+        (``has_image = False``).
         """
         images, prior = batch["image"], batch["prior"]  # [B, 3, S, S], [B, S, S]
         ok = batch["ok"].to(torch.bool)  # [B]

@@ -134,7 +134,7 @@ class SupervisedAdaptation(pl.LightningModule):
 
 @dataclass
 class SupervisedTraining:
-    """Training settings of :class:`SupervisedAdaptation` (defaults: SPEC §10; see its arguments)."""
+    """Training settings of :class:`SupervisedAdaptation` (defaults: docs/method.md §10; see its arguments)."""
 
     pooling: str = "rollout"
     lr: float = 5e-4

@@ -1,4 +1,4 @@
-"""Geometric priors M* from depth (SPEC §4): geometry, RANSAC ground plane, registered variants.
+"""Geometric priors M* from depth (docs/method.md §4): geometry, RANSAC ground plane, registered variants.
 
 Importing this package registers the built-in variants (``proximity``, ``height_band``,
 ``fixed_plane``, ``depth_only``) in :data:`gaft.registry.PRIORS`.

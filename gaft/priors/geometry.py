@@ -1,4 +1,4 @@
-"""Camera geometry of the prior: rays, back-projection, planes and paper Eq. 1 (SPEC §4).
+"""Camera geometry of the prior: rays, back-projection, planes and paper Eq. 1 (docs/method.md §4).
 
 Camera frame: OpenCV convention, x right, y down, z forward; depth d is the z coordinate, so a
 pixel (u, v) back-projects to p = d · ((u - cx)/fx, (v - cy)/fy, 1). A plane is n·p + δ = 0 with a

@@ -1,4 +1,4 @@
-"""Ground-plane RANSAC over the bottom rows of a depth map (SPEC §4, steps 2, 3 and 5).
+"""Ground-plane RANSAC over the bottom rows of a depth map (docs/method.md §4, steps 2, 3 and 5).
 
 All hypotheses are drawn and scored at once: three seed points each ([3, K] indices), normals by
 one batched cross product, residuals of a scoring subset of seed points (``score_points``) against
@@ -7,7 +7,7 @@ under the camera (through the camera centre, or tilted past ``max_tilt_deg``) ar
 The best candidate is refitted by least squares (SVD of the inliers' 3x3 scatter matrix) on its
 inliers among *all* seed points.
 
-Why the seed region only: RANSAC models the ground under the robot, and the SPEC draws the
+Why the seed region only: RANSAC models the ground under the robot, and docs/method.md §4 draws the
 hypotheses from the lowest rows. The inlier fraction is measured on the same points, so obstacles
 higher in the image (which are what the prior is about) never make a good ground fit fail, while a
 bottom region with no dominant plane (a bush, a wall filling the view) does.

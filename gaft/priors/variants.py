@@ -1,4 +1,4 @@
-"""Prior variants registered in ``gaft.priors`` (SPEC §4): proximity, height_band, fixed_plane, depth_only.
+"""Prior variants registered in ``gaft.priors`` (docs/method.md §4): proximity, height_band, fixed_plane, depth_only.
 
 Every variant is a small picklable object with a common call::
 

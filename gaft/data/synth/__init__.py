@@ -1,6 +1,6 @@
-"""Synthetic forest benchmark (SPEC §12): a procedural RGB-D traversal corpus and an RGB hazard set.
+"""Synthetic forest benchmark (docs/method.md §12): a procedural RGB-D traversal corpus and an RGB hazard set.
 
-``generate(out_dir, preset="tiny")`` writes both corpora in the formats of SPEC §2 so the real loaders,
+``generate(out_dir, preset="tiny")`` writes both corpora in the formats of docs/method.md §2 so the real loaders,
 prior and protocol run on them. Modules: ``textures`` (lookup-table noise), ``scene`` (primitives,
 ground, poses), ``layout`` (random forests), ``materials`` (albedo tables), ``primitives`` (per-scene
 arrays and bounding boxes), ``raycast`` (rays, ground and primitive hits, z-buffer), ``shading``

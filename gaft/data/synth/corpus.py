@@ -1,7 +1,7 @@
 """The two synthetic corpora: sequence plans, per-sequence rendering, sensor model, manifest rows.
 
-Traversal (Stage 1, SPEC §2.1): a legged robot's RGB-D camera walking short straight paths.
-Hazard (Stage 2, SPEC §2.2): a lower rover camera, RGB only; approach runs ending close to a light
+Traversal (Stage 1, docs/method.md §2.1): a legged robot's RGB-D camera walking short straight paths.
+Hazard (Stage 2, docs/method.md §2.2): a lower rover camera, RGB only; approach runs ending close to a light
 fallen log or a dark woody protrusion, and normal traversal with distractors.
 
 Every sequence is a pure function of (seed, corpus, kind, index): its layout, session, poses and sensor

@@ -1,4 +1,4 @@
-"""Reports from run directories (SPEC §11): Tables 1-3 and Figure 2 as Markdown, CSV and PNG.
+"""Reports from run directories (docs/method.md §11): Tables 1-3 and Figure 2 as Markdown, CSV and PNG.
 
 :func:`build_report` reads every run directory below the given paths (:mod:`gaft.evaluation.runs`),
 computes the statistics of :mod:`gaft.evaluation.stats`, sets the paper's figures beside ours where the

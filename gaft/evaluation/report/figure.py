@@ -1,4 +1,4 @@
-"""Figure 2 of the report as PNG (SPEC §11): repeated-LOSO F2 per repetition, run and method; paired ΔF2."""
+"""Figure 2 of the report as PNG (docs/method.md §11): repeated-LOSO F2 per repetition, run and method; paired ΔF2."""
 
 from __future__ import annotations
 

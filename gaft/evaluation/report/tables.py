@@ -1,4 +1,4 @@
-"""Rows of the paper's Tables 1-3 and of paired ΔF2, and their Markdown (SPEC §11).
+"""Rows of the paper's Tables 1-3 and of paired ΔF2, and their Markdown (docs/method.md §11).
 
 Every table is a list of row dicts (the CSV's columns, :data:`TABLE1_COLUMNS` and so on) with the paper's
 figures beside ours where the method names match; ``*_markdown`` renders the rows for report.md.

@@ -1,4 +1,7 @@
-"""The text of report.md (SPEC §11): how the numbers were made, the tables, Figure 2, notes, run directories."""
+"""The text of report.md (docs/method.md §11).
+
+How the numbers were made, the tables, Figure 2, notes, run directories.
+"""
 
 from __future__ import annotations
 
