@@ -36,7 +36,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from rich.console import Console
 
     from gaft.data.synth import generate
-    from gaft.study import StudyError, load_study, run_study
+    from gaft.pipelines.study import StudyError, load_study, run_study
 
     console = Console()
     if not Path(args.study).is_file():

@@ -23,7 +23,7 @@ from gaft.cli import main
 
 REPO = Path(__file__).resolve().parents[1]
 GOLDEN = Path(__file__).resolve().parent / "data" / "golden"
-SIZE = "42"  # 3x3 patches of the tiny ViT
+SIZE = 42  # 3x3 patches of the tiny ViT
 TABLES = ("table1.csv", "table2.csv", "table3.csv", "paired.csv")
 
 pytestmark = pytest.mark.usefixtures("plain_argv")
@@ -31,7 +31,6 @@ pytestmark = pytest.mark.usefixtures("plain_argv")
 
 def golden_study(out: Path, root: Path) -> dict:
     """The demo study's four methods (frozen, supervised, GAFT QKV, GAFT QKV+MLP) at test size: 1 seed, 2 reps."""
-    sized = ["--data.size", SIZE, "--model.backbone.img_size", SIZE]
     return {
         "name": "golden",
         "out": str(out),
@@ -40,18 +39,19 @@ def golden_study(out: Path, root: Path) -> dict:
         "seeds": [0],
         "protocol": {"repetitions": 2, "seed": 0, "folds": 3},
         "report": {"reference": "gaft_qkv_mlp", "draws": 200, "seed": 0},
-        "args": {
-            "stage1": ["--data.num_workers", 0, "--data.batch_size", 4, "--data.val_frac", 0.34, *sized,
-                       "--trainer.max_epochs", 1, "--trainer.limit_train_batches", 3, "--trainer.limit_val_batches", 2,
-                       "--model.preview_every_n_steps", 0],
-            "probe": ["--data.num_workers", 0, *sized, "--data.variants", 2, "--model.protocol.chunk", 2,
-                      "--model.protocol.probe.steps", 50, "--model.protocol.tensorboard", False,
-                      "--model.protocol.progress", False, "--trainer.accelerator", "cpu"],
-            "supervised": ["--data.init_args.num_workers", 0, "--data.init_args.size", SIZE, "--backbone.img_size",
-                           SIZE, "--data.init_args.variants", 2, "--protocol.chunk", 2, "--protocol.probe.steps", 50,
-                           "--protocol.tensorboard", False, "--protocol.progress", False, "--tensorboard", False,
-                           "--trainer.max_epochs", 1, "--trainer.limit_train_batches", 2,
-                           "--trainer.enable_progress_bar", False, "--retrain_every_repetition", False],
+        "overrides": {
+            "stage1": {"data": {"num_workers": 0, "batch_size": 4, "val_frac": 0.34, "size": SIZE},
+                       "model": {"backbone": {"img_size": SIZE}, "preview_every_n_steps": 0},
+                       "trainer": {"max_epochs": 1, "limit_train_batches": 3, "limit_val_batches": 2}},
+            "probe": {"data": {"num_workers": 0, "size": SIZE, "variants": 2},
+                      "model": {"backbone": {"img_size": SIZE},
+                                "protocol": {"chunk": 2, "probe": {"steps": 50}, "tensorboard": False,
+                                             "progress": False}},
+                      "trainer": {"accelerator": "cpu"}},
+            "supervised": {"data": {"num_workers": 0, "size": SIZE, "variants": 2}, "backbone": {"img_size": SIZE},
+                           "protocol": {"chunk": 2, "probe": {"steps": 50}, "tensorboard": False, "progress": False},
+                           "tensorboard": False, "retrain_every_repetition": False,
+                           "trainer": {"max_epochs": 1, "limit_train_batches": 2, "enable_progress_bar": False}},
         },
         "methods": [
             {"name": "frozen_rollout", "kind": "frozen", "probe": str(REPO / "configs/probe/frozen_rollout.yaml")},

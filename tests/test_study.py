@@ -9,7 +9,7 @@ import yaml
 from synth_fixtures import tiny_dataset
 
 from gaft.cli import main
-from gaft.study import (
+from gaft.pipelines.study import (
     DONE,
     PARTIAL,
     TODO,
@@ -19,12 +19,12 @@ from gaft.study import (
     plan_study,
     read_log,
     run_study,
-    step_command,
     step_state,
+    step_to_run,
 )
 
 REPO = Path(__file__).resolve().parents[1]
-SIZE = "42"  # 3x3 patches: the pipeline runs whole in seconds
+SIZE = 42  # 3x3 patches: the pipeline runs whole in seconds
 
 
 def _raw(out: Path, root: Path) -> dict:
@@ -37,14 +37,15 @@ def _raw(out: Path, root: Path) -> dict:
         "seeds": [0],
         "protocol": {"repetitions": 2, "seed": 0, "folds": 3},
         "report": {"reference": "gaft_qkv", "draws": 200},
-        "args": {
-            "stage1": ["--data.num_workers", 0, "--data.batch_size", 2, "--data.val_frac", 0.34, "--data.size", SIZE,
-                       "--model.backbone.img_size", SIZE, "--trainer.max_epochs", 1, "--trainer.limit_train_batches",
-                       2, "--model.preview_every_n_steps", 0],
-            "probe": ["--data.num_workers", 0, "--data.size", SIZE, "--model.backbone.img_size", SIZE,
-                      "--data.variants", 2, "--model.protocol.chunk", 2, "--model.protocol.probe.steps", 50,
-                      "--model.protocol.tensorboard", False, "--model.protocol.progress", False,
-                      "--trainer.accelerator", "cpu"],
+        "overrides": {
+            "stage1": {"data": {"num_workers": 0, "batch_size": 2, "val_frac": 0.34, "size": SIZE},
+                       "model": {"backbone": {"img_size": SIZE}, "preview_every_n_steps": 0},
+                       "trainer": {"max_epochs": 1, "limit_train_batches": 2}},
+            "probe": {"data": {"num_workers": 0, "size": SIZE, "variants": 2},
+                      "model": {"backbone": {"img_size": SIZE},
+                                "protocol": {"chunk": 2, "probe": {"steps": 50}, "tensorboard": False,
+                                             "progress": False}},
+                      "trainer": {"accelerator": "cpu"}},
         },
         "methods": [
             {"name": "frozen_rollout", "kind": "frozen", "probe": str(REPO / "configs/probe/frozen_rollout.yaml")},
@@ -63,20 +64,26 @@ def _statuses(outcome) -> dict[str, str]:
 
 def test_study_files_of_the_repository_parse_and_plan():
     demo = load_study(REPO / "configs/study/demo.yaml")
-    assert demo.seeds == (0, 1, 2) and demo.protocol.repetitions == 10 and demo.backbone_name == "tiny"
+    assert demo.seeds == (0, 1, 2) and demo.repetitions == 10 and demo.backbone_name == "tiny"
     assert [m.name for m in demo.methods] == ["frozen_rollout", "sup_lora_qkv", "gaft_qkv", "gaft_qkv_mlp"]
     steps = plan_study(demo)
     # frozen once; per seed: one supervised step, two GAFT entries of two steps each
     assert len(steps) == 1 + 3 * (1 + 2 + 2)
+    supervised = next(s for s in steps if s.id == "sup_lora_qkv/run2")
+    assert (supervised.command, supervised.configs) == ("supervised", ("configs/baselines/demo_sup_lora_qkv.yaml",))
+    # the entry's overrides over the study's: the supervised step gets both, and the study's protocol
+    assert supervised.values["retrain_every_repetition"] is False and supervised.values["trainer"]["max_epochs"] == 1
+    assert supervised.values["protocol"] == {"repetitions": 10, "seed": 0, "folds": 5, "tensorboard": False}
+    assert supervised.values["seed"] == 2 and supervised.values["backbone"] == {"name": "tiny"}
     paper = load_study(REPO / "configs/study/paper.yaml", {"data.hazard": "H", "backbone.weights": "W.pth"})
-    assert paper.seeds == tuple(range(10)) and paper.protocol.repetitions == 50
+    assert paper.seeds == tuple(range(10)) and paper.repetitions == 50
     names = {m.name for m in paper.methods}
     assert names == {"frozen_rollout", "sup_lora_qkv", "sup_lora_qkv_mlp", "vpt_deep", "adaptformer", "gaft_qkv",
                      "gaft_qkv_mlp"}
     probe = next(s for s in plan_study(paper) if s.id == "gaft_qkv/run3/loso")
-    args = list(probe.argv)
-    assert args[args.index("--model.backbone.weights") + 1] == "W.pth"
-    assert args[args.index("--data.root") + 1] == "H" and args[args.index("--model.run") + 1] == "3"
+    assert (probe.command, probe.configs) == ("test", ("configs/probe/gaft.yaml",))
+    assert probe.values["model"]["backbone"] == {"name": "dinov2_vits14", "weights": "W.pth"}
+    assert probe.values["data"] == {"root": "H"} and probe.values["model"]["run"] == 3
     ablations = load_study(REPO / "configs/study/ablations.yaml")
     labels = {(m.name, m.group, m.setting) for m in ablations.methods}
     assert ("gaft_qkv", "beta_kl", "0.001") in labels and ("gaft_qkv", "rank", "8") in labels
@@ -92,22 +99,32 @@ def test_plan_paths_and_commands(tmp_path):
     fit, probe = steps[3], steps[4]
     assert fit.out == tmp_path / "s" / "gaft_qkv" / "run4" / "stage1"
     assert probe.adapter == fit.adapter == fit.out / "checkpoints" / "best.adapter.safetensors"
-    args = list(fit.argv)
-    assert args[args.index("--seed_everything") + 1] == "4"
-    assert args[args.index("--trainer.logger.init_args.version") + 1] == "stage1"
-    assert args[args.index("--data.val_frac") + 1] == "0.34"  # YAML numbers become command-line text
-    probe_args = list(probe.argv)
-    assert probe_args[probe_args.index("--model.adapter") + 1] == str(fit.adapter)
-    assert probe_args[probe_args.index("--model.method") + 1] == "gaft_qkv"
-    assert probe_args[probe_args.index("--model.protocol.tensorboard") + 1] == "false"
-    assert "--model.run" not in steps[0].argv  # the frozen backbone has no runs
+    assert (fit.command, fit.configs) == ("fit", tuple(_raw(tmp_path, tmp_path)["methods"][1]["stage1"]))
+    assert fit.values["seed_everything"] == 4
+    assert fit.values["trainer"]["logger"]["init_args"] == {"save_dir": str(tmp_path / "s" / "gaft_qkv"),
+                                                            "name": "run4", "version": "stage1"}
+    # the study's own values and its overrides merge key by key
+    assert fit.values["data"] == {"root": str(tmp_path / "data" / "traversal"), "num_workers": 0, "batch_size": 2,
+                                  "val_frac": 0.34, "size": SIZE}
+    assert fit.values["trainer"]["max_epochs"] == 1 and fit.values["model"]["backbone"] == {"name": "tiny",
+                                                                                          "img_size": SIZE}
+    model = probe.values["model"]
+    assert model["adapter"] == str(fit.adapter) and model["method"] == "gaft_qkv" and model["run"] == 4
+    assert model["protocol"] == {"repetitions": 2, "seed": 0, "folds": 3, "chunk": 2, "probe": {"steps": 50},
+                                 "tensorboard": False, "progress": False}
+    assert model["out_dir"] == str(probe.out) and model["cache_dir"] == str(tmp_path / "s" / "cache" / "features")
+    assert "run" not in steps[0].values["model"]  # the frozen backbone has no runs
+    # what the child runs: the config files in order, then the values as one more config
+    assert probe.argv() == ["--config", probe.configs[0], "--config", json.dumps(probe.values)]
+    assert fit.argv()[:4] == ["--config", fit.configs[0], "--config", fit.configs[1]]
 
     # state follows the files: a last.ckpt makes the fit resumable, done.json + adapter make it done
-    assert step_state(fit) == TODO and "--ckpt_path" not in step_command(fit)
+    assert step_state(fit) == TODO and "ckpt_path" not in step_to_run(fit).values
     (fit.out / "checkpoints").mkdir(parents=True)
     (fit.out / "checkpoints" / "last.ckpt").write_bytes(b"x")
     assert step_state(fit) == PARTIAL
-    assert step_command(fit)[-2:] == ["--ckpt_path", "last"]  # found by the Trainer in the fixed logger folder
+    assert step_to_run(fit).values["ckpt_path"] == "last"  # found by the Trainer in the fixed logger folder
+    assert "ckpt_path" not in fit.values  # the plan itself stays as it was
     fit.adapter.write_bytes(b"x")
     assert step_state(fit) == PARTIAL  # a best adapter appears after the first epoch: not the end of the fit
     (fit.out / "done.json").write_text("{}")
@@ -135,10 +152,10 @@ def test_ablation_entries_and_reuse_of_stage1(tmp_path):
     assert [s.id for s in steps] == ["gaft_qkv-beta_kl-0.05/run0/stage1", "gaft_qkv-beta_kl-0.05/run0/loso",
                                      "gaft_qkv-rank-32/run0/loso"]
     assert steps[2].adapter == steps[0].adapter  # rank 32 at β 0.05 is the same model: one Stage 1
-    args = list(steps[2].argv)
-    assert args[args.index("--model.group") + 1] == "rank" and args[args.index("--model.setting") + 1] == "32"
+    model = steps[2].values["model"]
+    assert (model["group"], model["setting"]) == ("rank", "32")
     plain = plan_study(parse_study(_raw(tmp_path, tmp_path), "t.yaml"))[2]
-    assert "--model.group" not in plain.argv  # Table 1 entries carry no ablation label
+    assert "group" not in plain.values["model"]  # Table 1 entries carry no ablation label
 
 
 @pytest.mark.parametrize(
@@ -154,6 +171,12 @@ def test_ablation_entries_and_reuse_of_stage1(tmp_path):
         (lambda r: r["methods"][1].update(group="rank"), "'group' and 'setting' go together"),
         (lambda r: r["methods"][1].update(stage1_of="frozen_rollout"), "needs either 'stage1'"),
         (lambda r: r["data"].pop("traversal"), "data.traversal"),
+        (lambda r: r["protocol"].update(colour=1), "protocol: unknown protocol key(s) ['colour']"),
+        (lambda r: r["protocol"].update(beta=-1.0), "protocol.beta must be positive"),
+        (lambda r: r["overrides"].update(fit={}), "overrides: unknown key(s) fit"),
+        (lambda r: r["methods"][1].update(stage1_overrides=["--trainer.max_epochs", 1]),
+         "methods[1].stage1_overrides: expected a mapping, got list"),
+        (lambda r: r.update(args={}), "unknown key(s) args"),  # the command-line lists of earlier study files
     ],
 )
 def test_bad_study_files_name_the_key(tmp_path, change, message):
@@ -168,8 +191,40 @@ def test_missing_config_file_is_refused_before_anything_runs(tmp_path):
     raw = _raw(tmp_path / "s", tmp_path)
     raw["methods"][0]["probe"] = "configs/probe/nothing.yaml"
     with pytest.raises(StudyError, match=r"methods\[0\].probe: configs/probe/nothing.yaml"):
-        run_study(parse_study(raw, "t.yaml"), runner=lambda argv, log: pytest.fail("ran a step"))
+        run_study(parse_study(raw, "t.yaml"), runner=lambda step, log: pytest.fail("ran a step"))
     assert not (tmp_path / "s").exists()
+
+
+def test_overrides_take_dotted_keys_and_the_entry_wins(tmp_path):
+    raw = _raw(tmp_path / "s", tmp_path)
+    raw["overrides"]["probe"]["trainer.max_epochs"] = 3
+    raw["methods"][1]["probe_overrides"] = {"model.protocol.chunk": 1, "data": {"variants": 4}}
+    frozen, _, probe = plan_study(parse_study(raw, "t.yaml"))[:3]
+    assert frozen.values["trainer"] == {"default_root_dir": str(frozen.out), "accelerator": "cpu", "max_epochs": 3}
+    assert frozen.values["model"]["protocol"]["chunk"] == 2 and frozen.values["data"]["variants"] == 2
+    assert probe.values["model"]["protocol"]["chunk"] == 1 and probe.values["data"]["variants"] == 4
+    assert probe.values["model"]["protocol"]["probe"] == {"steps": 50}  # the rest of the study's protocol stays
+
+
+def test_command_line_reads_the_study_file_and_overrides_it(tmp_path, capsys):
+    file = tmp_path / "t.yaml"
+    file.write_text(yaml.safe_dump(_raw(tmp_path / "s", tmp_path)))
+    assert main(["study", "--config", str(file), "--dry_run", "--data.hazard", "H", "--protocol.repetitions", "3",
+                 "--only", "gaft_qkv", "--protocol.folds", "4"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert [line.split() for line in lines[::3]] == [["todo", "gaft_qkv/run0/stage1"], ["todo", "gaft_qkv/run0/loso"]]
+    assert lines[4].split() == ["gaft", "test", "--config", str(REPO / "configs/probe/gaft.yaml")]
+    values = json.loads(lines[5].split("values: ", 1)[1])
+    assert values["data"]["root"] == "H"
+    assert values["model"]["protocol"] == {"repetitions": 3, "seed": 0, "folds": 4, "chunk": 2, "probe": {"steps": 50},
+                                           "tensorboard": False, "progress": False}
+    assert not (tmp_path / "s").exists()  # a dry run writes nothing
+
+    raw = _raw(tmp_path / "s", tmp_path)
+    raw["methods"][0]["colour"] = "red"
+    file.write_text(yaml.safe_dump(raw))
+    assert main(["study", "--config", str(file), "--dry_run"]) == 2
+    assert f"gaft study: {file}: methods[0]: unknown key(s) colour" in capsys.readouterr().err
 
 
 # a tiny study end to end --------------------------------------------------------------------------
@@ -238,12 +293,12 @@ def test_interrupted_study_resumes_without_redoing_finished_steps(tmp_path, tiny
 
     # a finished study runs nothing, not even the report
     report_mtime = (out / "report" / "report.json").stat().st_mtime_ns
-    again = run_study(study, runner=lambda argv, log: pytest.fail(f"reran {argv}"))
+    again = run_study(study, runner=lambda step, log: pytest.fail(f"reran {step.id}"))
     assert set(_statuses(again).values()) == {"skipped"} and again.complete
     assert (out / "report" / "report.json").stat().st_mtime_ns == report_mtime
 
     # the folder is bound to its protocol: a rerun with other settings is refused
-    with pytest.raises(StudyError, match="protocol: recorded"):
+    with pytest.raises(StudyError, match="protocol.repetitions: recorded 2, requested 3"):
         run_study(load_study(file, {"protocol.repetitions": 3}))
 
 

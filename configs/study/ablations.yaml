@@ -49,7 +49,7 @@ methods:
   - {name: gaft_qkv, kind: gaft, group: rank, setting: "32", probe: configs/probe/gaft.yaml,
      stage1_of: gaft_qkv-default}
 
-  # prior variant (SPEC §4)
+  # prior variant (docs/method.md §4)
   - {name: gaft_qkv, kind: gaft, group: prior, setting: proximity, probe: configs/probe/gaft.yaml,
      stage1_of: gaft_qkv-default}
   - {name: gaft_qkv, kind: gaft, group: prior, setting: height_band, probe: configs/probe/gaft.yaml,

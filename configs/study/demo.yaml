@@ -22,10 +22,16 @@ report:
   reference: gaft_qkv_mlp
   draws: 10000
   seed: 0
-args:  # appended to every step of a kind: CPU settings for a two-core machine, and a shorter Stage 1
-  stage1: [--data.num_workers, 2, --trainer.accelerator, cpu, --trainer.max_epochs, 2]
-  probe: [--data.num_workers, 2, --trainer.accelerator, cpu, --model.protocol.tensorboard, false]
-  supervised: [--protocol.tensorboard, false]
+overrides:  # values over the configs of every step of a kind: CPU settings for two cores, a shorter Stage 1
+  stage1:
+    data: {num_workers: 2}
+    trainer: {accelerator: cpu, max_epochs: 2}
+  probe:
+    data: {num_workers: 2}
+    trainer: {accelerator: cpu}
+    model: {protocol: {tensorboard: false}}
+  supervised:
+    protocol: {tensorboard: false}
 methods:
   - name: frozen_rollout
     kind: frozen
@@ -35,7 +41,9 @@ methods:
     config: configs/baselines/demo_sup_lora_qkv.yaml
     # one training (of one epoch) per (seed, direction) on repetition 0 instead of one per repetition: the
     # later test normals were seen in training (the summary says so); it keeps the demo within its time
-    args: [--retrain_every_repetition, false, --trainer.max_epochs, 1]
+    overrides:
+      retrain_every_repetition: false
+      trainer: {max_epochs: 1}
   - name: gaft_qkv
     kind: gaft
     stage1: [configs/gaft/demo.yaml, configs/gaft/demo_qkv.yaml]

@@ -4,15 +4,15 @@
 #
 #   gaft study --config configs/study/paper.yaml --data.traversal DIR --data.hazard DIR \
 #              --backbone.weights dinov2_vits14_pretrain.pth
-#   gaft study --config configs/study/paper.yaml ... --dry-run      # the steps, their state and commands
+#   gaft study --config configs/study/paper.yaml ... --dry_run      # the steps, their state, configs and values
 #
 # Resumable: interrupt it at any time and rerun the same command. Seeds are the Stage 1 seeds of GAFT and
 # the training seeds of the supervised baselines; the protocol seed fixes the splits, shared by all methods.
 name: paper
 out: runs/study/paper
 data:
-  traversal: DATA/forent    # RGB-D traversal set (manifest.csv, SPEC §2.1)
-  hazard: DATA/hazard       # hazard set (manifest.csv, SPEC §2.2)
+  traversal: DATA/forent    # RGB-D traversal set (manifest.csv, docs/method.md §2.1)
+  hazard: DATA/hazard       # hazard set (manifest.csv, docs/method.md §2.2)
 backbone:
   name: dinov2_vits14
   weights: WEIGHTS/dinov2_vits14_pretrain.pth

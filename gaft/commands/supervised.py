@@ -1,4 +1,4 @@
-"""``gaft supervised``: a supervised PEFT baseline (SPEC §10), trained inside the repeated-LOSO protocol.
+"""``gaft supervised``: a supervised PEFT baseline (docs/method.md §10), trained inside the repeated-LOSO protocol.
 
     gaft supervised --config configs/baselines/sup_lora_qkv_mlp.yaml --data.root HAZARD_DIR \\
         --backbone.weights dinov2_vits14_pretrain.pth --seed 3
@@ -15,26 +15,17 @@ HELP = "supervised PEFT baseline: adapter + head trained per LOSO split, evaluat
 
 
 def build_parser():
-    """The jsonargparse parser of ``gaft supervised`` (top-level keys: the runner's init arguments)."""
-    from jsonargparse import ActionConfigFile, ArgumentParser
+    """The jsonargparse parser of ``gaft supervised`` (:func:`gaft.pipelines.supervised.build_parser`)."""
+    from gaft.pipelines.supervised import build_parser as build
 
-    from gaft.pipelines.supervised import SupervisedBaseline
-
-    parser = ArgumentParser(prog="gaft supervised", description=HELP, default_meta=False)
-    parser.add_argument("--config", action=ActionConfigFile, help="config file(s) (YAML), merged in order")
-    parser.add_class_arguments(SupervisedBaseline, fail_untyped=True, sub_configs=True)
-    return parser
+    return build("gaft supervised", HELP)
 
 
 def instantiate(argv: list[str]):
     """Parse ``argv`` and build the :class:`SupervisedBaseline` it describes (without running it)."""
-    from gaft.pipelines.supervised import SupervisedBaseline
+    from gaft.pipelines.supervised import instantiate as build
 
-    parser = build_parser()
-    config = parser.parse_args(argv)
-    objects = parser.instantiate_classes(config).as_dict()
-    objects.pop("config", None)
-    return SupervisedBaseline(**objects)
+    return build(argv, build_parser())
 
 
 def main(argv: list[str]) -> int:

@@ -295,3 +295,26 @@ class SupervisedBaseline:
         }
         return run_protocol(frames, self.out_dir, replace(cfg, progress=False), meta, features_for=features_for,
                             method_settings=settings)
+
+
+# configuration: the parser of gaft supervised ----------------------------------------------------
+
+
+def build_parser(prog: str = "gaft supervised", description: str | None = None):
+    """The jsonargparse parser of a baseline's config (top-level keys: :class:`SupervisedBaseline`'s arguments)."""
+    from jsonargparse import ActionConfigFile, ArgumentParser
+
+    parser = ArgumentParser(prog=prog, description=description, default_meta=False)
+    parser.add_argument("--config", action=ActionConfigFile, help="config file(s) (YAML), merged in order")
+    parser.add_class_arguments(SupervisedBaseline, fail_untyped=True, sub_configs=True)
+    return parser
+
+
+def instantiate(argv: list[str], parser=None) -> SupervisedBaseline:
+    """Parse ``argv`` (``--config FILE``..., dotted overrides) with ``parser`` (default :func:`build_parser`)
+    and build the baseline it describes, without running it."""
+    parser = parser or build_parser()
+    config = parser.parse_args(argv)
+    objects = parser.instantiate_classes(config).as_dict()
+    objects.pop("config", None)
+    return SupervisedBaseline(**objects)

@@ -1,0 +1,420 @@
+"""The study file (``configs/study/*.yaml``): what a study runs, checked with errors that name the file and key.
+
+Top-level keys::
+
+    name: demo                      # default: the file's stem
+    out: runs/study/demo            # the study folder (required)
+    data: {traversal: DIR, hazard: DIR}      # Stage 1 RGB-D set (needed by gaft entries), hazard set (required)
+    backbone: {name: dinov2_vits14, weights: FILE}   # given to every step; null leaves the configs' values
+    seeds: 10                       # a count (0..N-1) or a list of distinct seeds
+    protocol: {repetitions: 50, seed: 0, folds: 5}   # fields of gaft.evaluation.protocol.ProtocolConfig
+    report: {reference: gaft_qkv_mlp, draws: 10000, seed: 0}   # arguments of build_report
+    overrides:                      # values given to every step of a kind, over its config files
+      stage1: {data: {num_workers: 2}, trainer: {max_epochs: 2}}       # gaft fit
+      probe: {model: {protocol: {tensorboard: false}}}                 # gaft test (Stage 2)
+      supervised: {protocol: {tensorboard: false}}                     # gaft supervised
+    methods: [...]                  # the entries, below
+
+``protocol`` holds :class:`~gaft.evaluation.protocol.ProtocolConfig` fields, whose defaults apply to what it
+leaves out. ``repetitions``, ``seed`` and ``folds`` reach every evaluation of the study (``model.protocol`` of
+a Stage 2 step, ``protocol`` of a supervised one) so that all methods are judged on the same splits and a
+step is done when it holds that many repetitions; any other key given here is passed on too.
+
+Each entry of ``methods`` is one method (or one method under an ablation setting)::
+
+    name: gaft_qkv                  # the method name of the summaries and the report (required)
+    kind: gaft                      # frozen | gaft | supervised (required)
+    id: gaft_qkv-default            # its folder (default: name, or name-group-setting)
+    probe: configs/probe/gaft.yaml  # frozen, gaft: the Stage 2 config
+    probe_overrides: {...}          # frozen, gaft: values over it
+    stage1: [configs/gaft/qkv.yaml, configs/ablations/rank_8.yaml]   # gaft: Stage 1 configs, stacked in order
+    stage1_overrides: {...}         # gaft: values over them
+    stage1_of: gaft_qkv-default     # gaft, instead of stage1: evaluate the adapters of that entry
+    config: configs/baselines/sup_lora_qkv.yaml   # supervised: the baseline's config
+    overrides: {...}                # supervised: values over it
+    group: rank                     # with setting: a Table 3 row (frozen, gaft)
+    setting: "8"
+    seeds: [0, 1]                   # default: the study's
+
+Overrides are nested mappings of the step's own config keys (``model: {backbone: {img_size: 42}}``); plain
+keys merge into ``class_path``/``init_args`` groups as they do on the command line, and a dotted key is a
+path (``trainer.max_epochs: 2`` is ``trainer: {max_epochs: 2}``). A step's values are, in this order of
+precedence from lowest: what the study sets itself (data root, backbone, output folders, protocol, seed),
+the study's ``overrides`` of its kind, the entry's own. Config paths are relative to the working directory.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from gaft.evaluation.protocol import ProtocolConfig, ProtocolError
+
+KINDS = ("frozen", "gaft", "supervised")
+STEP_KINDS = ("stage1", "probe", "supervised")
+# the protocol settings every evaluation of a study receives, whether the study file gives them or not
+SHARED_PROTOCOL_KEYS = ("repetitions", "seed", "folds")
+RESERVED_IDS = ("cache", "logs", "report")
+
+_TOP_KEYS = {"name", "out", "data", "backbone", "seeds", "protocol", "report", "overrides", "methods"}
+_ENTRY_KEYS = {"name", "id", "kind", "stage1", "stage1_of", "stage1_overrides", "probe", "probe_overrides",
+               "config", "overrides", "group", "setting", "seeds"}
+_ENTRY_NEEDS = {"frozen": ("probe",), "gaft": ("probe",), "supervised": ("config",)}
+_ENTRY_FORBIDS = {
+    "frozen": ("stage1", "stage1_of", "stage1_overrides", "config", "overrides"),
+    "gaft": ("config", "overrides"),
+    "supervised": ("stage1", "stage1_of", "stage1_overrides", "probe", "probe_overrides", "group", "setting"),
+}
+
+
+class StudyError(ValueError):
+    """A study file is malformed, or a study folder holds a study with other settings."""
+
+
+# nested values ------------------------------------------------------------------------------------
+
+
+def nest(values: Mapping[str, Any]) -> dict[str, Any]:
+    """Dotted keys as paths (``{"a.b": 1}`` → ``{"a": {"b": 1}}``), merged with nested ones, recursively."""
+    out: dict[str, Any] = {}
+    for key, value in values.items():
+        value = nest(value) if isinstance(value, Mapping) else value
+        *parents, leaf = str(key).split(".")
+        node = out
+        for part in parents:
+            if not isinstance(node.get(part), dict):
+                node[part] = {}
+            node = node[part]
+        node[leaf] = merge(node[leaf], value) if isinstance(node.get(leaf), dict) and isinstance(value, dict) \
+            else value
+    return out
+
+
+def merge(*layers: Mapping[str, Any]) -> dict[str, Any]:
+    """Deep merge of nested mappings, later layers winning; a non-mapping value replaces what was there."""
+    out: dict[str, Any] = {}
+    for layer in layers:
+        for key, value in layer.items():
+            if isinstance(value, Mapping) and isinstance(out.get(key), dict):
+                out[key] = merge(out[key], value)
+            else:
+                out[key] = json.loads(json.dumps(value)) if isinstance(value, Mapping | list) else value
+    return out
+
+
+# the study file ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ReportSettings:
+    """Arguments of :func:`gaft.evaluation.report.build_report`."""
+
+    reference: str = "gaft_qkv_mlp"
+    draws: int = 10_000
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class Method:
+    """One study entry: a method (or a method under an ablation setting) and the configs that make it.
+
+    ``id`` names its folder (default: ``name``, or ``name-group-setting`` for an ablation); ``name`` is
+    the method name written into summaries, so it must be one of the report's (``gaft_qkv`` ...).
+    """
+
+    name: str
+    kind: str
+    id: str
+    probe: str | None = None  # Stage 2 config (frozen, gaft)
+    probe_overrides: Mapping[str, Any] = field(default_factory=dict)
+    stage1: tuple[str, ...] = ()  # Stage 1 configs, stacked in order (gaft)
+    stage1_overrides: Mapping[str, Any] = field(default_factory=dict)
+    stage1_of: str | None = None  # reuse the Stage 1 adapters of another gaft entry (same configuration)
+    config: str | None = None  # baselines config (supervised)
+    overrides: Mapping[str, Any] = field(default_factory=dict)
+    group: str | None = None  # Table 3 family (beta_kl, rank, prior, pooling)
+    setting: str | None = None
+    seeds: tuple[int, ...] | None = None  # None: the study's
+
+
+@dataclass(frozen=True)
+class Study:
+    """A resolved study file; see the module docstring for what each part becomes."""
+
+    name: str
+    out: Path
+    traversal: str | None
+    hazard: str
+    backbone_name: str | None
+    backbone_weights: str | None
+    seeds: tuple[int, ...]
+    protocol: Mapping[str, Any]  # ProtocolConfig fields given to every evaluation (see protocol_values)
+    report: ReportSettings
+    methods: tuple[Method, ...]
+    overrides: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)  # step kind → values
+    source: str = "<study>"
+
+    @property
+    def repetitions(self) -> int:
+        """What a finished evaluation of this study holds."""
+        return int(self.protocol["repetitions"])
+
+    def fixed(self) -> dict[str, Any]:
+        """The settings a study folder is bound to: data, backbone and protocol (methods and seeds may grow)."""
+        return {
+            "data": {"traversal": self.traversal, "hazard": self.hazard},
+            "backbone": {"name": self.backbone_name, "weights": self.backbone_weights},
+            "protocol": dict(self.protocol),
+        }
+
+    def method(self, entry_id: str) -> Method:
+        for m in self.methods:
+            if m.id == entry_id:
+                return m
+        raise KeyError(entry_id)
+
+
+def _seeds(value: Any, where: str) -> tuple[int, ...]:
+    if isinstance(value, bool):
+        raise StudyError(f"{where}: expected a number of seeds or a list of seeds, got {value!r}")
+    if isinstance(value, int):
+        if value < 1:
+            raise StudyError(f"{where}: expected at least 1 seed, got {value}")
+        return tuple(range(value))
+    if isinstance(value, str):
+        try:
+            return _seeds(yaml.safe_load(value) if "," not in value else [int(s) for s in value.split(",")], where)
+        except ValueError as err:
+            raise StudyError(f"{where}: expected a count or comma-separated seeds, got {value!r}") from err
+    if isinstance(value, list) and value and all(isinstance(s, int) and not isinstance(s, bool) for s in value):
+        if len(set(value)) != len(value) or min(value) < 0:
+            raise StudyError(f"{where}: seeds must be distinct non-negative integers, got {value}")
+        return tuple(value)
+    raise StudyError(f"{where}: expected a number of seeds or a list of seeds, got {value!r}")
+
+
+def _paths(value: Any, where: str) -> tuple[str, ...]:
+    if value is None:
+        return ()
+    if isinstance(value, str):
+        return (value,)
+    if not isinstance(value, list) or not all(isinstance(v, str) and v for v in value):
+        raise StudyError(f"{where}: expected a config file or a list of config files, got {value!r}")
+    return tuple(value)
+
+
+def _mapping(value: Any, where: str, known: set[str] | None = None) -> dict[str, Any]:
+    if value is None:
+        return {}
+    if not isinstance(value, Mapping):
+        raise StudyError(f"{where}: expected a mapping, got {type(value).__name__}")
+    unknown = sorted(set(value) - known) if known is not None else []
+    if unknown:
+        raise StudyError(f"{where}: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+    return dict(value)
+
+
+def _values(value: Any, where: str) -> dict[str, Any]:
+    """An overrides mapping: nested config keys of one step, dotted keys expanded."""
+    values = _mapping(value, where)
+    bad = [k for k in values if not isinstance(k, str) or not k or k.startswith("-")]
+    if bad:
+        raise StudyError(f"{where}: expected config keys (e.g. trainer: {{max_epochs: 2}}), got {bad[0]!r}")
+    return nest(values)
+
+
+def _int(value: Any, where: str, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise StudyError(f"{where}: expected an integer >= {minimum}, got {value!r}")
+    return value
+
+
+def _protocol(value: Any, source: str) -> dict[str, Any]:
+    """The study's protocol values, checked by :meth:`ProtocolConfig.coerce`; the shared keys always set."""
+    given = nest(_mapping(value, f"{source}: protocol"))
+    defaults = ProtocolConfig()
+    minimum = {"repetitions": 1, "seed": 0, "folds": 2}
+    shared = {key: _int(given.get(key, getattr(defaults, key)), f"{source}: protocol.{key}", minimum[key])
+              for key in SHARED_PROTOCOL_KEYS}
+    protocol = {**shared, **{k: v for k, v in given.items() if k not in shared}}
+    try:
+        ProtocolConfig.coerce(protocol)
+    except (ProtocolError, TypeError) as err:
+        raise StudyError(f"{source}: protocol: {err}") from err
+    return protocol
+
+
+def _entry_id(name: str, group: str | None, setting: str | None) -> str:
+    return name if group is None else f"{name}-{group}-{setting}"
+
+
+def _method(raw: Any, where: str) -> Method:
+    if not isinstance(raw, Mapping):
+        raise StudyError(f"{where}: expected a mapping with name and kind, got {raw!r}")
+    _mapping(raw, where, _ENTRY_KEYS)
+    name, kind = raw.get("name"), raw.get("kind")
+    if not isinstance(name, str) or not name:
+        raise StudyError(f"{where}.name: expected the method name (e.g. gaft_qkv), got {name!r}")
+    if kind not in KINDS:
+        raise StudyError(f"{where}.kind: expected one of {', '.join(KINDS)}, got {kind!r}")
+    for key in _ENTRY_NEEDS[kind]:
+        if not raw.get(key):
+            raise StudyError(f"{where}: a {kind} entry needs {key!r}")
+    for key in _ENTRY_FORBIDS[kind]:
+        if key in raw:
+            raise StudyError(f"{where}: {key!r} does not apply to a {kind} entry")
+    if kind == "gaft" and bool(raw.get("stage1")) == bool(raw.get("stage1_of")):
+        raise StudyError(f"{where}: a gaft entry needs either 'stage1' (config files) or 'stage1_of' (an entry id)")
+    for key in ("probe", "config"):
+        if raw.get(key) is not None and not isinstance(raw[key], str):
+            raise StudyError(f"{where}.{key}: expected one config file, got {raw[key]!r}")
+    group, setting = raw.get("group"), raw.get("setting")
+    if (group is None) != (setting is None):
+        raise StudyError(f"{where}: 'group' and 'setting' go together (got {group!r}, {setting!r})")
+    group = None if group is None else str(group)
+    setting = None if setting is None else str(setting)
+    entry_id = str(raw.get("id") or _entry_id(name, group, setting))
+    if "/" in entry_id or entry_id.startswith(".") or entry_id in RESERVED_IDS:
+        raise StudyError(f"{where}.id: {entry_id!r} cannot name a folder of the study (no '/', not cache/logs/report)")
+    return Method(
+        name=name,
+        kind=kind,
+        id=entry_id,
+        probe=raw.get("probe"),
+        probe_overrides=_values(raw.get("probe_overrides"), f"{where}.probe_overrides"),
+        stage1=_paths(raw.get("stage1"), f"{where}.stage1"),
+        stage1_overrides=_values(raw.get("stage1_overrides"), f"{where}.stage1_overrides"),
+        stage1_of=raw.get("stage1_of"),
+        config=raw.get("config"),
+        overrides=_values(raw.get("overrides"), f"{where}.overrides"),
+        group=group,
+        setting=setting,
+        seeds=None if raw.get("seeds") is None else _seeds(raw["seeds"], f"{where}.seeds"),
+    )
+
+
+def parse_study(raw: Any, source: str = "<study>", overrides: Mapping[str, Any] | None = None) -> Study:
+    """Check and resolve a study mapping (the content of a study file).
+
+    ``overrides`` are merged over it, nested or by dotted key (``{"data.hazard": DIR}``, ``{"protocol":
+    {"repetitions": 3}}``, ``{"seeds": "0,4"}``), as the command line gives them; ``None`` values are ignored.
+    """
+    if not isinstance(raw, Mapping):
+        raise StudyError(f"{source}: expected a mapping at the top level")
+    given = {k: v for k, v in (overrides or {}).items() if v is not None}
+    raw = merge(nest(raw), nest(given))
+    _mapping(raw, source, _TOP_KEYS)
+    data = _mapping(raw.get("data"), f"{source}: data", {"traversal", "hazard"})
+    backbone = _mapping(raw.get("backbone"), f"{source}: backbone", {"name", "weights"})
+    report = _mapping(raw.get("report"), f"{source}: report", set(ReportSettings.__dataclass_fields__))
+    step_overrides = _mapping(raw.get("overrides"), f"{source}: overrides", set(STEP_KINDS))
+    if not data.get("hazard"):
+        raise StudyError(f"{source}: data.hazard (the hazard set folder) is required")
+    if not raw.get("out"):
+        raise StudyError(f"{source}: 'out' (the study folder) is required")
+    raw_methods = raw.get("methods")
+    if not isinstance(raw_methods, list) or not raw_methods:
+        raise StudyError(f"{source}: 'methods' must be a non-empty list of entries")
+    methods = tuple(_method(m, f"{source}: methods[{i}]") for i, m in enumerate(raw_methods))
+    ids = [m.id for m in methods]
+    duplicates = sorted({i for i in ids if ids.count(i) > 1})
+    if duplicates:
+        raise StudyError(f"{source}: entry id(s) {', '.join(duplicates)} appear twice; give each entry its own 'id'")
+    by_id = {m.id: m for m in methods}
+    for i, m in enumerate(methods):
+        if m.stage1_of is not None:
+            target = by_id.get(m.stage1_of)
+            if target is None or target.kind != "gaft" or target.stage1_of is not None:
+                raise StudyError(f"{source}: methods[{i}].stage1_of: {m.stage1_of!r} must be the id of a gaft "
+                                 "entry with its own stage1")
+    if any(m.kind == "gaft" for m in methods) and not data.get("traversal"):
+        raise StudyError(f"{source}: data.traversal (the Stage 1 RGB-D set) is required by gaft entries")
+    defaults = ReportSettings()
+    rep = ReportSettings(
+        reference=str(report.get("reference", defaults.reference)),
+        draws=_int(report.get("draws", defaults.draws), f"{source}: report.draws", 1),
+        seed=_int(report.get("seed", defaults.seed), f"{source}: report.seed", 0),
+    )
+    return Study(
+        name=str(raw.get("name") or Path(source).stem),
+        out=Path(raw["out"]),
+        traversal=None if not data.get("traversal") else str(data["traversal"]),
+        hazard=str(data["hazard"]),
+        backbone_name=backbone.get("name"),
+        backbone_weights=None if backbone.get("weights") is None else str(backbone["weights"]),
+        seeds=_seeds(raw.get("seeds", 1), f"{source}: seeds"),
+        protocol=_protocol(raw.get("protocol"), source),
+        report=rep,
+        methods=methods,
+        overrides={kind: _values(step_overrides.get(kind), f"{source}: overrides.{kind}") for kind in STEP_KINDS},
+        source=source,
+    )
+
+
+def load_study(path: str | os.PathLike, overrides: Mapping[str, Any] | None = None) -> Study:
+    """Read and check a study file (see :func:`parse_study` for ``overrides``)."""
+    path = Path(path)
+    if not path.is_file():
+        raise StudyError(f"{path}: no such study file")
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f" (line {mark.line + 1})" if mark is not None else ""
+        raise StudyError(f"{path}: not valid YAML{where}: {err}") from err
+    return parse_study(raw, str(path), overrides)
+
+
+def add_study_arguments(parser) -> None:
+    """The study file's keys as arguments of a jsonargparse parser, so ``--config FILE`` reads a study file
+    and dotted flags override it (``--data.hazard DIR``, ``--protocol.repetitions 3``). Unset values are
+    ``None`` (or empty), and :func:`parse_study` applies the defaults."""
+    from typing import Any as AnyValue
+
+    parser.add_argument("--name", type=str | None, default=None, help="study name (default: the file's stem)")
+    parser.add_argument("--out", type=str | None, default=None, help="study folder")
+    parser.add_argument("--data.traversal", type=str | None, default=None, help="Stage 1 RGB-D traversal set")
+    parser.add_argument("--data.hazard", type=str | None, default=None, help="Stage 2 hazard set")
+    parser.add_argument("--backbone.name", type=str | None, default=None, help="backbone preset of every step")
+    parser.add_argument("--backbone.weights", type=str | None, default=None, help="backbone weights file")
+    parser.add_argument("--seeds", type=int | list[int] | str | None, default=None,
+                        help="number of seeds, a list, or comma-separated seeds (default: 1)")
+    parser.add_argument("--protocol", type=dict[str, AnyValue], default={},
+                        help="ProtocolConfig fields of every evaluation (--protocol.repetitions 3)")
+    defaults = ReportSettings()
+    parser.add_argument("--report.reference", type=str | None, default=None,
+                        help=f"reference method of the paired ΔF2 (default: {defaults.reference})")
+    parser.add_argument("--report.draws", type=int | None, default=None,
+                        help=f"bootstrap draws (default: {defaults.draws})")
+    parser.add_argument("--report.seed", type=int | None, default=None,
+                        help=f"bootstrap seed (default: {defaults.seed})")
+    for kind, command in zip(STEP_KINDS, ("gaft fit", "gaft test", "gaft supervised"), strict=True):
+        parser.add_argument(f"--overrides.{kind}", type=dict[str, AnyValue], default={},
+                            help=f"values over the configs of every {kind} step ({command})")
+    parser.add_argument("--methods", type=list[dict[str, AnyValue]] | None, default=None,
+                        help="the entries (see the study file format in gaft.pipelines.study.schema)")
+
+
+def missing_files(study: Study) -> list[str]:
+    """``"methods[i].key: PATH"`` for every config file of the study that does not exist."""
+    missing = []
+    for i, m in enumerate(study.methods):
+        for key, paths in (("probe", [m.probe]), ("stage1", m.stage1), ("config", [m.config])):
+            missing += [f"methods[{i}].{key}: {p}" for p in paths if p is not None and not Path(p).is_file()]
+    return missing
+
+
+def select_methods(study: Study, ids: Sequence[str]) -> Study:
+    """The study restricted to the entries ``ids`` (plus the entries their ``stage1_of`` needs)."""
+    known = [m.id for m in study.methods]
+    unknown = [i for i in ids if i not in known]
+    if unknown:
+        raise StudyError(f"{study.source}: unknown entry id(s) {', '.join(unknown)}; entries: {', '.join(known)}")
+    wanted = set(ids) | {m.stage1_of for m in study.methods if m.id in ids and m.stage1_of}
+    return replace(study, methods=tuple(m for m in study.methods if m.id in wanted))
