@@ -155,7 +155,7 @@ def test_data_index_pairs_and_reports_unpaired(tmp_path, capsys):
     for name in ("seqA/f1", "seqA/f2", "seqB/f3"):
         cv2.imwrite(str(tmp_path / "depth" / f"{name}.png"), dep)
     np.save(tmp_path / "depth" / "seqA" / "lonely_depth.npy", np.ones((24, 32), np.float32))
-    assert main(["data", "index", str(tmp_path), "--sequence-from-dir"]) == 0
+    assert main(["data", "index", str(tmp_path), "--sequence_from_dir", "true"]) == 0
     captured = capsys.readouterr()
     assert "3 frames in 2 sequence(s)" in captured.out
     assert "RGB files without depth: 1" in captured.err and "rgb/seqB/lonely_rgb.png" in captured.err
