@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import sys
 from collections.abc import Sequence
 
@@ -40,7 +39,11 @@ def _overview() -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``gaft ARGV``; returns the exit status. A user error ends the command with its message on stderr
+    (exit 2) instead of a traceback; ``--debug`` anywhere in ARGV shows the traceback."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    argv = [a for a in argv if a != "--debug"]
     if not argv or argv[0] in ("-h", "--help"):
         print(_overview())
         return 0
@@ -49,30 +52,35 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         print(__version__)
         return 0
+    try:
+        return _dispatch(argv)
+    except KeyboardInterrupt:
+        print(f"gaft {argv[0]}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as error:
+        from gaft.errors import user_error_in
+
+        cause = user_error_in(error)
+        if debug or cause is None:
+            raise
+        message = str(cause) if not isinstance(cause, OSError) or not cause.filename else \
+            f"{cause.filename}: {cause.strerror or cause}"
+        print(f"gaft {argv[0]}: {message}\n(run with --debug for the traceback)", file=sys.stderr)
+        return 2
+
+
+def _dispatch(argv: list[str]) -> int:
     if argv[0] in LIGHTNING_COMMANDS:
         lightning_cli(argv)
         return 0
-
-    from gaft.commands import discover
+    from gaft.commands import discover, run_command
 
     commands = discover()
     if argv[0] not in commands:
         known = ", ".join([*LIGHTNING_COMMANDS, *commands])
         print(f"gaft: unknown command {argv[0]!r}; known commands: {known}", file=sys.stderr)
         return 2
-    module = commands[argv[0]]
-    if hasattr(module, "add_arguments") or hasattr(module, "VERBS"):
-        from gaft.commands import run_command
-
-        return run_command(argv[0], module, argv[1:])
-    if callable(getattr(module, "main", None)):
-        # a command with its own parser (e.g. jsonargparse, for class_path configs) takes the raw arguments
-        return int(module.main(argv[1:]) or 0)
-    parser = argparse.ArgumentParser(prog=f"gaft {argv[0]}", description=getattr(module, "HELP", None))
-    module.configure(parser)
-    args = parser.parse_args(argv[1:])
-    result = module.run(args)
-    return int(result or 0)
+    return run_command(argv[0], commands[argv[0]], argv[1:])
 
 
 if __name__ == "__main__":

@@ -13,8 +13,10 @@ from collections.abc import Callable, Mapping
 from importlib.metadata import entry_points
 from typing import Any
 
+from gaft.errors import UserError
 
-class RegistryError(KeyError):
+
+class RegistryError(UserError, KeyError):
     """Unknown name or malformed spec; the message lists what is known."""
 
     def __str__(self) -> str:  # KeyError would quote the message

@@ -222,24 +222,8 @@ def test_import_gives_back_what_was_written(tmp_path, ros2, storage, compression
     assert (loaded.camera.fx, loaded.camera.fy, loaded.camera.cx, loaded.camera.cy) == (K[0], K[4], K[2], K[5])
 
 
-def _rgbd_reads_timestamps(tmp_path: Path) -> bool:
-    from gaft.data.rgbd import DatasetError, TraversalSet
-
-    probe = tmp_path / "probe"
-    probe.mkdir()
-    (probe / "camera.json").write_text(json.dumps({"K": list(K), "width": 64, "height": 48, "depth_scale": 0.001}))
-    (probe / "manifest.csv").write_text("rgb,depth,sequence,timestamp\na.png,a.png,s,1.0\n")
-    try:
-        TraversalSet(probe)
-    except DatasetError:
-        return False
-    return True
-
-
 @needs_ros
 def test_imported_set_loads_through_the_stage1_datamodule_and_gaft_prior(tmp_path):
-    if not _rgbd_reads_timestamps(tmp_path):
-        pytest.xfail("gaft/data/rgbd.py refuses the manifest's 'timestamp' column (it must be an optional column)")
     from gaft.data.forent_datamodule import ForEntDataModule
     from gaft.priors import Proximity
 

@@ -22,7 +22,7 @@ from gaft.adapters import LoRAQKV
 from gaft.adapters.io import save_adapter
 from gaft.backbone import BackboneConfig
 from gaft.cli import lightning_cli
-from gaft.commands.supervised import instantiate
+from gaft.pipelines.supervised import instantiate
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "configs"

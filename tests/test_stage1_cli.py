@@ -108,3 +108,38 @@ def test_ddp_two_processes_matches_one_process_on_the_same_global_batch(traversa
     assert len(one) == len(two) == 4
     assert one[-1] < one[0]  # it trains
     assert two == pytest.approx(one, rel=1e-4, abs=1e-6)
+
+
+def _fit_args(root: Path, runs: Path, name: str) -> list[str]:
+    return ["fit", "--config", str(CONFIGS / "demo.yaml"), "--data.root", str(root), "--data.num_workers", "0",
+            "--data.batch_size", "2", "--data.val_frac", "0.2", "--data.size", "42", "--model.backbone.img_size", "42",
+            "--model.preview_every_n_steps", "0", "--trainer.logger.init_args.save_dir", str(runs),
+            "--trainer.logger.init_args.name", name, "--trainer.logger.init_args.version", "v"]
+
+
+def test_resume_with_other_settings_is_refused_naming_the_keys(traversal, tmp_path, capsys):
+    from gaft.cli import main
+
+    runs = tmp_path / "runs"
+    args = _fit_args(traversal, runs, "a")
+    lightning_cli([*args, "--trainer.max_epochs", "1"])
+    last = runs / "a" / "v" / "checkpoints" / "last.ckpt"
+    changed = [*args, "--trainer.max_epochs", "2", "--model.lr", "0.01", "--data.split_seed", "4",
+               "--ckpt_path", str(last)]
+    assert main(changed) == 2
+    err = capsys.readouterr().err
+    assert "model.init_args.lr: recorded 0.002, requested 0.01" in err and "data.init_args.split_seed" in err
+    assert "--allow_changed_settings" in err and "Traceback" not in err
+    # the same settings resume; explicitly allowed changes win over the checkpoint's hyperparameters
+    allowed = lightning_cli([*changed[:-2], "--allow_changed_settings", "true", "--ckpt_path", str(last)])
+    assert allowed.model.lr == 0.01 and allowed.trainer.current_epoch == 2
+
+
+def test_a_truncated_checkpoint_is_one_message(traversal, tmp_path, capsys):
+    from gaft.cli import main
+
+    bad = tmp_path / "last.ckpt"
+    bad.write_bytes(b"PK\x03\x04 not a whole checkpoint")
+    assert main([*_fit_args(traversal, tmp_path / "runs", "b"), "--ckpt_path", str(bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[0].startswith(f"gaft fit: {bad}: not a readable Lightning checkpoint") and "Traceback" not in str(err)

@@ -18,12 +18,11 @@ from safetensors.torch import load_file
 from gaft.adapters import LoRAQKV
 from gaft.backbone import BackboneConfig
 from gaft.cli import main
-from gaft.commands.supervised import instantiate
 from gaft.evaluation.features import FeatureTable, synthetic_feature_table
 from gaft.evaluation.protocol import RESULT_COLUMNS, ProtocolConfig, ProtocolError, read_results, run_protocol
 from gaft.evaluation.splits import LosoSplitter
 from gaft.modules.supervised import SupervisedAdaptation
-from gaft.pipelines.supervised import LEAKAGE_CAVEAT, SupervisedBaseline, pair_seed
+from gaft.pipelines.supervised import LEAKAGE_CAVEAT, SupervisedBaseline, instantiate, pair_seed
 
 REPO = Path(__file__).resolve().parents[1]
 BASELINES = REPO / "configs" / "baselines"

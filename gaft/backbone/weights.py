@@ -35,6 +35,7 @@ import torch
 from torch import Tensor, nn
 
 from gaft.backbone.vit import resize_pos_embed
+from gaft.errors import UserError
 
 FORMATS = ("dinov2", "timm", "hf")
 
@@ -55,7 +56,7 @@ _POS_EMBED_RULES: dict[tuple[str, bool], tuple[str, bool]] = {
 _REGISTER_KEYS = ("register_tokens", "reg_token", "embeddings.register_tokens")
 
 
-class WeightsFormatError(ValueError):
+class WeightsFormatError(UserError, ValueError):
     """A weights file whose layout or shapes do not fit the backbone."""
 
 

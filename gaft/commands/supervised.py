@@ -14,23 +14,17 @@ from __future__ import annotations
 HELP = "supervised PEFT baseline: adapter + head trained per LOSO split, evaluated by the Stage 2 protocol"
 
 
-def build_parser():
-    """The jsonargparse parser of ``gaft supervised`` (:func:`gaft.pipelines.supervised.build_parser`)."""
-    from gaft.pipelines.supervised import build_parser as build
+def add_arguments(parser) -> None:
+    from gaft.pipelines.supervised import add_arguments as baseline_arguments
 
-    return build("gaft supervised", HELP)
-
-
-def instantiate(argv: list[str]):
-    """Parse ``argv`` and build the :class:`SupervisedBaseline` it describes (without running it)."""
-    from gaft.pipelines.supervised import instantiate as build
-
-    return build(argv, build_parser())
+    baseline_arguments(parser)
 
 
-def main(argv: list[str]) -> int:
+def run(cfg) -> int:
     """Run one seed of a supervised baseline; prints the LOSO F2 and where the results are."""
-    baseline = instantiate(argv)
+    from gaft.pipelines.supervised import from_config
+
+    baseline = from_config(cfg)
     summary = baseline.run()
     f2 = summary["metrics"]["f2"]
     sd = "" if f2["sd"] is None else f" ± {f2['sd']:.4f}"

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from gaft.errors import UserError
 from gaft.evaluation.evaluations import NO_RUN, Evaluations, RunInfo
 from gaft.evaluation.schema import (
     RESULT_COLUMNS,
@@ -33,7 +34,7 @@ POOLING_CONTROLS = ("frozen_cls", "frozen_mean")
 REFERENCE_KEYS = ("prevalence", "stratified_random_f2", "always_hazard_f2")
 
 
-class RunDirectoryError(ValueError):
+class RunDirectoryError(UserError, ValueError):
     """A run directory is missing a file, a column or a key, or holds a malformed value."""
 
 

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gaft.errors import UserError
 from gaft.evaluation.features import FeatureTable
 
 NORMAL_SPLIT_MODES = ("frame", "sequence")
@@ -28,7 +29,7 @@ _PARTITION_STREAM = 0  # domain separation of the seeded streams
 _FOLD_STREAM = 1
 
 
-class SplitError(ValueError):
+class SplitError(UserError, ValueError):
     """The hazard set cannot be split as asked (too few scenarios, groups or sequences)."""
 
 

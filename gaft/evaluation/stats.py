@@ -17,10 +17,11 @@ from typing import Any
 
 import numpy as np
 
+from gaft.errors import UserError
 from gaft.evaluation.evaluations import NO_RUN, Evaluations
 
 
-class PairingError(ValueError):
+class PairingError(UserError, ValueError):
     """Two methods' evaluations cannot be paired on (run, repetition, direction)."""
 
 

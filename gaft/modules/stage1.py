@@ -215,8 +215,9 @@ class GeoAnchoredAdaptation(pl.LightningModule):
         own = {name for name, _ in self.adapter.named_parameters()}
         checkpoint["state_dict"] = {k: v for k, v in checkpoint["state_dict"].items()
                                     if k.removeprefix("backbone.") in own}
-        checkpoint["gaft"] = {"backbone": backbone_record(self.backbone_config, self.weights_sha256),
-                              "adapter": self.adapter_spec, "adapter_parameters": int(self.adapter.num_parameters())}
+        checkpoint.setdefault("gaft", {}).update(
+            backbone=backbone_record(self.backbone_config, self.weights_sha256), adapter=self.adapter_spec,
+            adapter_parameters=int(self.adapter.num_parameters()))
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         saved = checkpoint.get("gaft")

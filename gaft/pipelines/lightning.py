@@ -9,14 +9,47 @@ on a :class:`gaft.data.forent_datamodule.ForEntDataModule`). ``test`` and ``pred
 
 from __future__ import annotations
 
+import json
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
-from lightning.pytorch.cli import LightningCLI
+import torch
+from lightning.pytorch.callbacks import Callback
+from lightning.pytorch.cli import LightningCLI, SaveConfigCallback
 
+from gaft.errors import UserError
+from gaft.io import atomic_write
 from gaft.modules.extractor import HazardFeatureExtractor
 from gaft.modules.precision import effective_precision
+from gaft.records import differences
+
+# Settings that change how a fit computes, compared on resume; the rest (workers, logging, progress bars,
+# max_epochs, which is how a fit is extended) may change freely.
+RESUME_CHECKED = ("model", "data", "seed_everything", "trainer.accumulate_grad_batches", "trainer.gradient_clip_val",
+                  "trainer.precision")
+RESUME_FREE = {"num_workers", "pin_memory", "preview_every_n_steps", "preview_frames"}
+
+
+class ResumeMismatchError(UserError, ValueError):
+    """``--ckpt_path`` names a checkpoint of a fit with other settings."""
+
+
+class SaveConfig(SaveConfigCallback):
+    """``config.yaml`` of the run: in the log folder, or in ``model.out_dir`` for a Stage 2 evaluation.
+
+    An evaluation writes nothing outside its output folder (a shared ``default_root_dir`` would hold the
+    config of whichever run came last); the CLI writes it there itself, also when every feature is cached
+    and no loop runs.
+    """
+
+    def setup(self, trainer, pl_module, stage: str) -> None:
+        if not isinstance(pl_module, HazardFeatureExtractor):
+            super().setup(trainer, pl_module, stage)
+
+    def write(self, folder: Path) -> Path:
+        return atomic_write(Path(folder) / self.config_filename, self.parser.dump(self.config, skip_none=False))
 
 
 class GaftCLI(LightningCLI):
@@ -26,25 +59,63 @@ class GaftCLI(LightningCLI):
         kwargs.setdefault("subclass_mode_model", True)
         kwargs.setdefault("subclass_mode_data", True)
         kwargs.setdefault("save_config_kwargs", {"overwrite": True})
+        kwargs.setdefault("save_config_callback", SaveConfig)
         super().__init__(*args, **kwargs)
 
     def add_arguments_to_parser(self, parser) -> None:
+        parser.add_argument("--allow_changed_settings", type=bool, default=False,
+                            help="resume (--ckpt_path) although model or data settings differ from the checkpoint's; "
+                                 "the values given here win")
         hook = getattr(self.model_class, "link_cli_arguments", None)
         if callable(hook):
             hook(parser)
 
+    # resuming: the checkpoint's settings must be the requested ones ------------------------------
+    def parse_arguments(self, parser, args) -> None:
+        super().parse_arguments(parser, args)
+        self._requested = None
+        sub = self.config.get("subcommand")
+        if sub != "fit":
+            return
+        config = self.config[sub]
+        ckpt_path = config.get("ckpt_path")
+        if not ckpt_path or not Path(ckpt_path).is_file():
+            return
+        recorded = _recorded_config(Path(ckpt_path))
+        requested = _checked(config.as_dict())
+        if recorded is None:
+            return
+        changed = differences(_checked(recorded), requested)
+        if changed and not config.get("allow_changed_settings"):
+            raise ResumeMismatchError(
+                f"{ckpt_path} was trained with other settings; resume with the same settings, or pass "
+                "--allow_changed_settings true to continue with the new ones. Differing: " + "; ".join(changed))
+        # LightningCLI applies the checkpoint's model hyperparameters over the command line next; what the
+        # user asked for is put back before anything is built
+        self._requested = config.get("model").clone() if changed else None
+
     def before_instantiate_classes(self) -> None:
         # bf16-mixed on a GPU, fp32 on the CPU (docs/method.md §8): one config file serves both
         config = self.config[self.subcommand] if self.subcommand else self.config
+        if getattr(self, "_requested", None) is not None:
+            config["model"] = self._requested
         trainer = config.get("trainer")
         if trainer is not None:
             trainer["precision"] = effective_precision(trainer.get("precision"), trainer.get("accelerator"))
+
+    def after_instantiate_classes(self) -> None:
+        if self.subcommand == "fit" and self.save_config_callback is not None:
+            # plain JSON values only: a checkpoint must load with weights_only=True
+            config = json.loads(json.dumps(self.config[self.subcommand].as_dict(), default=str))
+            config.pop("config", None)
+            self.trainer.callbacks.append(RecordConfig(config))
 
     # Stage 2: the loops of the extractor feed the evaluation pipeline ----------------------------
     def test(self, model, datamodule=None, ckpt_path=None, **kwargs: Any) -> None:
         if isinstance(model, HazardFeatureExtractor):
             from gaft.pipelines.hazard import evaluate
 
+            self._save_config(model)
             evaluate(self.trainer, model, datamodule, ckpt_path=ckpt_path)
             return
         self.trainer.test(model, datamodule=datamodule, ckpt_path=ckpt_path, **kwargs)
@@ -53,9 +124,52 @@ class GaftCLI(LightningCLI):
         if isinstance(model, HazardFeatureExtractor):
             from gaft.pipelines.hazard import extract_features
 
+            self._save_config(model)
             extract_features(self.trainer, model, datamodule, loop="predict", ckpt_path=ckpt_path)
             return
         self.trainer.predict(model, datamodule=datamodule, ckpt_path=ckpt_path, **kwargs)
+
+
+    def _save_config(self, model: HazardFeatureExtractor) -> None:
+        callback = next((c for c in self.trainer.callbacks if isinstance(c, SaveConfig)), None)
+        if callback is not None and self.trainer.is_global_zero:
+            callback.write(model.out_dir)
+
+
+class RecordConfig(Callback):
+    """Puts the fit's config (as given to the CLI) into every checkpoint, so a resume can be compared with it."""
+
+    def __init__(self, config: dict[str, Any]) -> None:
+        self.config = config
+
+    def on_save_checkpoint(self, trainer, pl_module, checkpoint: dict[str, Any]) -> None:
+        checkpoint.setdefault("gaft", {})["config"] = self.config
+
+
+def _recorded_config(path: Path) -> dict[str, Any] | None:
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # a truncated or foreign file: say so instead of a pickle traceback
+        raise ResumeMismatchError(f"{path}: not a readable Lightning checkpoint ({type(err).__name__}: {err})") \
+            from err
+    return (checkpoint.get("gaft") or {}).get("config")
+
+
+def _checked(config: dict[str, Any]) -> dict[str, Any]:
+    """The part of a fit config that a resume must keep (see :data:`RESUME_CHECKED`)."""
+    out: dict[str, Any] = {}
+    for key in RESUME_CHECKED:
+        value: Any = config
+        for part in key.split("."):
+            value = value.get(part) if isinstance(value, dict) else None
+        out[key] = _drop_free(value)
+    return out
+
+
+def _drop_free(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _drop_free(v) for k, v in value.items() if k not in RESUME_FREE}
+    return value
 
 
 def lightning_cli(args: Sequence[str] | None = None, run: bool = True) -> GaftCLI:

@@ -300,21 +300,30 @@ class SupervisedBaseline:
 # configuration: the parser of gaft supervised ----------------------------------------------------
 
 
+def add_arguments(parser) -> None:
+    """The baseline's config keys (top level: :class:`SupervisedBaseline`'s arguments) on a jsonargparse parser."""
+    parser.add_class_arguments(SupervisedBaseline, fail_untyped=True, sub_configs=True)
+
+
 def build_parser(prog: str = "gaft supervised", description: str | None = None):
-    """The jsonargparse parser of a baseline's config (top-level keys: :class:`SupervisedBaseline`'s arguments)."""
+    """A jsonargparse parser of a baseline's config, with ``--config`` (several files merge in order)."""
     from jsonargparse import ActionConfigFile, ArgumentParser
 
     parser = ArgumentParser(prog=prog, description=description, default_meta=False)
     parser.add_argument("--config", action=ActionConfigFile, help="config file(s) (YAML), merged in order")
-    parser.add_class_arguments(SupervisedBaseline, fail_untyped=True, sub_configs=True)
+    add_arguments(parser)
     return parser
+
+
+def from_config(cfg) -> SupervisedBaseline:
+    """The baseline of a parsed config whose classes are instantiated (the ``config`` key is ignored)."""
+    objects = cfg.as_dict() if hasattr(cfg, "as_dict") else dict(cfg)
+    objects.pop("config", None)
+    return SupervisedBaseline(**objects)
 
 
 def instantiate(argv: list[str], parser=None) -> SupervisedBaseline:
     """Parse ``argv`` (``--config FILE``..., dotted overrides) with ``parser`` (default :func:`build_parser`)
     and build the baseline it describes, without running it."""
     parser = parser or build_parser()
-    config = parser.parse_args(argv)
-    objects = parser.instantiate_classes(config).as_dict()
-    objects.pop("config", None)
-    return SupervisedBaseline(**objects)
+    return from_config(parser.instantiate_classes(parser.parse_args(argv)))

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 from gaft.data.bags.sync import stamp_text
+from gaft.errors import UserError
 
 
-class BagError(ValueError):
+class BagError(UserError, ValueError):
     """A bag, topic, message, events line or setting that cannot be used as given.
 
     The message names the bag (its path), the topic and the message (index in its topic and time) or the

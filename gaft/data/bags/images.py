@@ -18,6 +18,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from gaft.errors import UserError
+
 IMAGE = "sensor_msgs/msg/Image"
 COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
 IMAGE_TYPES = (IMAGE, COMPRESSED_IMAGE)
@@ -35,7 +37,7 @@ MAX_DEPTH_MM = 65535
 PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1]  # fast; the files are lossless at every level
 
 
-class EncodingError(ValueError):
+class EncodingError(UserError, ValueError):
     """An image message that cannot be decoded as the kind of image its topic should carry."""
 
 

@@ -54,6 +54,7 @@ from typing import Any
 
 import yaml
 
+from gaft.errors import UserError
 from gaft.evaluation.protocol import ProtocolConfig, ProtocolError
 
 KINDS = ("frozen", "gaft", "supervised")
@@ -73,7 +74,7 @@ _ENTRY_FORBIDS = {
 }
 
 
-class StudyError(ValueError):
+class StudyError(UserError, ValueError):
     """A study file is malformed, or a study folder holds a study with other settings."""
 
 
