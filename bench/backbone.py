@@ -38,7 +38,10 @@ def main() -> None:
     parser.add_argument("--img-size", type=int, default=224)
     parser.add_argument("--backbone", default="dinov2_vits14")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks the script runs (CI)")
     args = parser.parse_args()
+    if args.smoke:
+        args.backbone, args.img_size, args.batch, args.iters, args.warmup = "tiny", 42, 2, 1, 0
 
     from gaft.backbone import RandomInitWarning, attention_rollout, build_backbone
     from gaft.registry import ADAPTERS

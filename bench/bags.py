@@ -1,6 +1,6 @@
 """Frames per second of ``gaft data import-bag`` on a synthetic bag (480×640 rgb8 + 16UC1 depth + camera_info).
 
-Usage: python bench/bags.py [--frames 300] [--workers 1 2] [--ros 2] [--threads N]
+Usage: python bench/bags.py [--frames 300] [--workers 1 2] [--ros 2] [--threads N] [--smoke]
 
 Writes one bag with rosbags' own writer (uncompressed: a raw RealSense-like recording, about 1.5 MB a frame),
 then imports it into a fresh folder with each worker count: the scan (every message deserialised, times,
@@ -101,7 +101,10 @@ def main() -> None:
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--ros", type=int, choices=(1, 2), default=2, help="write a ROS 1 or a ROS 2 bag")
     parser.add_argument("--threads", type=int, default=None, help="OpenCV/OpenMP/torch threads in this process")
+    parser.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks the script runs (CI)")
     args = parser.parse_args()
+    if args.smoke:
+        args.frames, args.workers = 3, [1]
     if args.threads is not None:
         import cv2
 

@@ -37,9 +37,15 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--dim", type=int, default=384)
     parser.add_argument("--device", default=None, help="device of the batched probes (default: cpu)")
+    parser.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks the script runs (CI)")
     args = parser.parse_args()
+    counts = None
+    if args.smoke:
+        args.repetitions, args.chunk, args.oracle_repetitions, args.dim = 2, 2, 1, 8
+        counts = {"log": 6, "protrusion": 6}
     torch.set_num_threads(args.threads)
-    table = synthetic_feature_table(dim=args.dim, signal="none", seed=0)
+    sizes = {"positives": counts, "normals": 40, "variants": 2} if counts else {}
+    table = synthetic_feature_table(**sizes, dim=args.dim, signal="none", seed=0)
     print(f"features: {len(table)} rows ({table.counts()}), {table.dim}-d; torch threads: {args.threads}")
 
     batched, summary = _time(table, args.repetitions, args.chunk, "batched", args.device)

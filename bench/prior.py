@@ -136,7 +136,10 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=32, help="distinct generated frames (cycled)")
     parser.add_argument("--seconds", type=float, default=2.0, help="timing window per configuration")
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks the script runs (CI)")
     args = parser.parse_args()
+    if args.smoke:
+        args.frames, args.seconds, args.workers = 4, 0.2, [1]
 
     from gaft.priors import limit_blas_threads
 

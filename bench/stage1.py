@@ -80,6 +80,7 @@ def main() -> int:
     parser.add_argument("--backbone", default=None, help="override the config's backbone preset")
     parser.add_argument("--adapter", default=None, help="registered adapter name overriding the config's")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks the script runs (CI)")
     args = parser.parse_args()
 
     from gaft.backbone import VisionTransformer
@@ -87,6 +88,8 @@ def main() -> int:
     if args.device == "cuda" and not torch.cuda.is_available():
         print("bench/stage1.py: --device cuda but no CUDA device is available", file=sys.stderr)
         return 2
+    if args.smoke:
+        args.config, args.batch, args.iters, args.warmup = REPO / "configs" / "gaft" / "demo.yaml", 2, 1, 0
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -103,6 +106,7 @@ def main() -> int:
         "prior": F.interpolate(coarse, size=(size, size), mode="bilinear")[:, 0].to(device),  # smooth M*-like maps
         "valid": torch.ones(args.batch, size, size, device=device),
         "ok": torch.ones(args.batch, dtype=torch.bool, device=device),
+        "has_image": torch.ones(args.batch, dtype=torch.bool, device=device),
     }
     target = torch.zeros(args.batch, backbone.embed_dim, device=device)
     cuda = device.type == "cuda"

@@ -49,7 +49,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=40)
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--smoke", action="store_true", help="tiny sizes, seconds: checks the script runs (CI)")
     args = parser.parse_args()
+    if args.smoke:
+        args.frames, args.workers = 2, [1]
     for w in args.workers:
         fps, cpu_ms = bench(args.frames, w)
         print(f"workers={w}: {fps:.1f} frames/s wall; {cpu_ms:.0f} CPU ms/frame "
