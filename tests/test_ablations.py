@@ -18,6 +18,7 @@ GRID = {
     "beta_kl": ["0.001", "0.005", "0.01", "0.05"],
     "rank": ["8", "16", "32"],
     "prior": ["depth_only", "fixed_plane", "height_band", "proximity"],
+    "alpha": ["ratio"],  # gaft's own row: the other reading of the paper's alpha (docs/method.md §14 D7.1)
 }
 LOGGER_NAME = "trainer.logger.init_args.name"
 pytestmark = [pytest.mark.filterwarnings("ignore::gaft.backbone.RandomInitWarning"),
@@ -75,6 +76,14 @@ def test_an_ablation_file_overrides_one_value_and_the_model_uses_it(group, setti
         dim = model.backbone.embed_dim
         assert model.adapter.num_parameters() == len(layers) * int(setting) * (dim + 3 * dim)
         assert model.beta_kl == base.model.beta_kl == 0.05
+    elif group == "alpha":
+        assert leaves == {"model.init_args.adapter.init_args.alpha_mode": "ratio"}
+        layers = [m for m in model.backbone.modules() if isinstance(m, LoRALinear)]
+        assert model.adapter._init_args["alpha"] == 0.5 and model.adapter._init_args["r"] == 32
+        assert layers and all(m.scaling == 0.5 / 32 for m in layers)  # Hu et al.'s alpha / r = 0.015625
+        base_layers = [m for m in base.model.backbone.modules() if isinstance(m, LoRALinear)]
+        assert all(m.scaling == 0.5 for m in base_layers)  # the default reads alpha as the scale itself
+        assert model.beta_kl == 0.05 and data.prior.params() == base.datamodule.prior.params()
     else:
         prefix = "data.init_args.prior."
         assert all(key.startswith(prefix) for key in leaves), sorted(leaves)
