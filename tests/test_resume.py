@@ -1,0 +1,78 @@
+"""Exact resume of a Stage 1 fit killed with SIGKILL, at an epoch boundary and in the middle of an epoch.
+
+The resumed run must end where an uninterrupted one ends: the same ``global_step`` and the same adapter
+weights (bit for bit: the data order, the optimiser and the schedule all resume from the checkpoint).
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from stage1_fixtures import make_traversal
+
+HERE = Path(__file__).resolve().parent
+DRIVER = HERE / "resume_driver.py"
+EPOCHS = 2
+
+
+@pytest.fixture(scope="module")
+def traversal(tmp_path_factory):
+    # 10 frames in 5 sequences: 8 training frames, 4 steps per epoch at batch 2
+    return make_traversal(tmp_path_factory.mktemp("trav"), frames=10, sequences=5)
+
+
+def _fit(root: Path, out: Path, kill: str | None = None, ckpt: Path | None = None) -> int:
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(HERE.parent), str(HERE)]), "OMP_NUM_THREADS": "1"}
+    args = [sys.executable, str(DRIVER), str(root), str(out), str(EPOCHS), kill or "", str(ckpt or "")]
+    return subprocess.run(args, env=env, capture_output=True, text=True, timeout=300).returncode
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(traversal, tmp_path_factory):
+    out = tmp_path_factory.mktemp("full")
+    assert _fit(traversal, out) == 0
+    return torch.load(out / "result.pt")
+
+
+@pytest.mark.parametrize("kill", ["epoch:1", "step:6"], ids=["end_of_epoch", "mid_epoch"])
+def test_a_killed_fit_resumes_exactly(traversal, uninterrupted, tmp_path, kill):
+    assert _fit(traversal, tmp_path, kill=kill) == -9  # SIGKILL: nothing after the last checkpoint survives
+    assert not (tmp_path / "result.pt").exists()
+    assert _fit(traversal, tmp_path, ckpt=tmp_path / "last.ckpt") == 0
+    resumed = torch.load(tmp_path / "result.pt")
+    assert uninterrupted["global_step"] == 2 * 4 and resumed["global_step"] == uninterrupted["global_step"]
+    for key, value in uninterrupted["adapter"].items():
+        assert torch.equal(resumed["adapter"][key], value), key
+
+
+def test_the_data_position_saved_at_an_epoch_end_skips_nothing_of_the_next_epoch(traversal, tmp_path):
+    # without validation Lightning checkpoints at the training epoch's end, when trainer.current_epoch already
+    # names the next epoch: the saved position must belong to the finished epoch, or a resume skips new batches
+    import lightning.pytorch as pl
+    from lightning.pytorch.callbacks import ModelCheckpoint
+
+    from gaft.adapters import LoRAQKVMLP
+    from gaft.backbone import BackboneConfig
+    from gaft.data.forent_datamodule import ForEntDataModule
+    from gaft.modules import GeoAnchoredAdaptation
+    from gaft.priors import Proximity
+
+    def data():
+        return ForEntDataModule(str(traversal), Proximity(), batch_size=2, val_frac=0.0, split_seed=0, shuffle_seed=0)
+
+    module = GeoAnchoredAdaptation(BackboneConfig(name="tiny"), LoRAQKVMLP(r=4), beta_kl=0.05, lr=5e-3,
+                                   weight_decay=0.01, warmup_frac=0.2)
+    pl.Trainer(accelerator="cpu", max_epochs=1, logger=False, enable_progress_bar=False, enable_model_summary=False,
+               callbacks=[ModelCheckpoint(dirpath=tmp_path, save_last=True)]).fit(module, data())
+    state = torch.load(tmp_path / "last.ckpt", weights_only=False)["ForEntDataModule"]
+    assert state == {"epoch": 0, "batches_done": 5}  # 10 training frames, batch 2
+    fresh = data()
+    fresh.load_state_dict(state)
+    sampler = fresh.train_dataloader().sampler
+    sampler.set_epoch(1)  # what Lightning does when the resumed fit starts epoch 1
+    assert len(list(sampler)) == 10
