@@ -169,3 +169,23 @@ def test_a_frozen_control_runs_alone(tmp_path, tiny, one_thread):
     summary = json.loads((tmp_path / "runs" / "probe" / "frozen_cls" / "summary.json").read_text())
     assert summary["method"] == "frozen_cls" and summary["pooling"] == "cls"
     assert "group" not in summary  # the report files frozen_cls under Table 3's pooling rows by its name
+
+
+# every open choice of the prior is visible --------------------------------------------------------
+
+
+@pytest.mark.parametrize("path", sorted((CONFIGS / "gaft").glob("*.yaml")), ids=lambda p: p.name)
+def test_stage1_configs_write_every_prior_parameter_with_the_value_used(path):
+    """The RANSAC gates gaft adds (score_points, max_tilt_deg, min_camera_height) are config values, not defaults."""
+    from gaft.priors.variants import Proximity
+
+    prior = (yaml.safe_load(path.read_text()).get("data") or {}).get("init_args", {}).get("prior")
+    if prior is None:
+        assert base_of(path) is not None, f"{path}: a stand-alone Stage 1 config without data.prior"
+        return  # a file stacked on a base inherits the base's prior
+    assert prior["class_path"] == "gaft.priors.variants.Proximity"
+    written = prior["init_args"]
+    used = Proximity(**written).params()
+    assert used.pop("name") == "proximity"
+    assert written == used  # every parameter, and nothing else
+    assert {"score_points", "max_tilt_deg", "min_camera_height"} <= set(written)

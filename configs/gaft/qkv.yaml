@@ -65,6 +65,10 @@ data:
         inlier_threshold: 0.02
         min_seed_points: 50
         min_inlier_frac: 0.3
+        # gaft's own RANSAC choices, not in the paper (docs/method.md §14 D4.2, D4.3):
+        score_points: 512       # seed points that score each hypothesis (the winner is recounted on all)
+        max_tilt_deg: 80.0      # a plane tilted further from the camera's up axis is not ground; null: off
+        min_camera_height: 0.15 # metres; a plane nearer the camera centre is not ground
         seed: 0
     prior_cache: null         # or the --out folder of 'gaft prior' made with the parameters above
     batch_size: 32
