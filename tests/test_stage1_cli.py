@@ -143,3 +143,15 @@ def test_a_truncated_checkpoint_is_one_message(traversal, tmp_path, capsys):
     assert main([*_fit_args(traversal, tmp_path / "runs", "b"), "--ckpt_path", str(bad)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[0].startswith(f"gaft fit: {bad}: not a readable Lightning checkpoint") and "Traceback" not in str(err)
+
+
+def test_a_fit_in_which_every_prior_failed_exits_with_the_reasons_and_writes_no_adapter(tmp_path, capsys):
+    from gaft.cli import main
+
+    root = make_traversal(tmp_path / "trav", frames=6, sequences=3, failed=tuple(range(6)))
+    runs = tmp_path / "runs"
+    assert main([*_fit_args(root, runs, "none"), "--trainer.max_epochs", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "every training frame was left out of L_geo (reasons: no_valid_depth: 4)" in err
+    assert "gaft data check" in err and "Traceback" not in err
+    assert not list(runs.rglob("*.adapter.safetensors"))

@@ -53,6 +53,8 @@ class AdapterCheckpoint(ModelCheckpoint):
     def _sync(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         if not trainer.is_global_zero or not hasattr(pl_module, "export_adapter"):
             return
+        if getattr(pl_module, "geo_steps", 1) == 0:
+            return  # no step of this run had a loss term to learn from: no adapter to hand to Stage 2
         for path in self._kept():
             stamp = path.stat().st_mtime_ns
             if self._seen.get(str(path)) == stamp:

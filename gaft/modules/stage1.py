@@ -32,6 +32,7 @@ from torch.optim.lr_scheduler import LambdaLR
 from gaft.adapters.base import Adapter
 from gaft.adapters.io import backbone_record, save_adapter
 from gaft.backbone import BackboneConfig, attention_rollout
+from gaft.errors import UserError
 from gaft.modules.losses import geo_loss, kl_loss, warmup_cosine
 
 log = logging.getLogger(__name__)
@@ -39,6 +40,10 @@ log = logging.getLogger(__name__)
 
 class NonFiniteLossError(FloatingPointError):
     """The Stage 1 loss became NaN or infinite; the message names the step and the batch's frames."""
+
+
+class NothingToLearnError(UserError, RuntimeError):
+    """A training epoch in which no frame had a valid prior: L_geo never had a term, the fit would anchor nothing."""
 
 
 class GeoAnchoredAdaptation(pl.LightningModule):
@@ -105,6 +110,7 @@ class GeoAnchoredAdaptation(pl.LightningModule):
         self._preview: dict[str, Any] | None = None
         self._excluded: Counter[str] = Counter()
         self._seen = 0
+        self.geo_steps = 0  # training steps of this run whose batch had a frame with a valid prior
 
     # identity ---------------------------------------------------------------------------------
     @property
@@ -177,11 +183,23 @@ class GeoAnchoredAdaptation(pl.LightningModule):
     def _count_excluded(self, batch: dict[str, Any]) -> None:
         ok = batch["ok"].to(torch.bool)
         self._seen += len(ok)
+        if bool(ok.any()):
+            self.geo_steps += 1
         self._excluded.update(reason for reason, good in zip(batch["reason"], ok.tolist()) if not good)
         self.log("train/excluded_frames", float((~ok).sum()), on_step=False, on_epoch=True, reduce_fx="sum",
                  sync_dist=True, batch_size=len(ok))
 
     def on_train_epoch_end(self) -> None:
+        used = self._seen - sum(self._excluded.values())
+        if self._trainer is not None:  # every rank decides alike
+            used = int(self.trainer.strategy.reduce(torch.tensor(float(used), device=self.device), reduce_op="sum"))
+        if used == 0:
+            reasons = ", ".join(f"{k}: {v}" for k, v in sorted(self._excluded.items())) or "none recorded"
+            raise NothingToLearnError(
+                f"epoch {self.current_epoch}: every training frame was left out of L_geo (reasons: {reasons}); "
+                "the fit would anchor nothing and no adapter is written. Check the traversal set with "
+                "'gaft data check ROOT' (a depth_scale that turns millimetres into kilometres, a camera.json of "
+                "another camera, or depth maps without ground in the bottom rows make RANSAC fail)")
         if self._excluded:
             reasons = ", ".join(f"{k}: {v}" for k, v in sorted(self._excluded.items()))
             rank_zero_info(f"epoch {self.current_epoch}: {sum(self._excluded.values())} of {self._seen} training "
@@ -217,7 +235,7 @@ class GeoAnchoredAdaptation(pl.LightningModule):
                                     if k.removeprefix("backbone.") in own}
         checkpoint.setdefault("gaft", {}).update(
             backbone=backbone_record(self.backbone_config, self.weights_sha256), adapter=self.adapter_spec,
-            adapter_parameters=int(self.adapter.num_parameters()))
+            adapter_parameters=int(self.adapter.num_parameters()), geo_steps=self.geo_steps)
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         saved = checkpoint.get("gaft")
@@ -227,6 +245,7 @@ class GeoAnchoredAdaptation(pl.LightningModule):
 
         check_adapter_record({"backbone": saved["backbone"], "adapter": saved["adapter"]}, self.backbone_config,
                              self.adapter_spec, source="checkpoint", weights_sha256=self.weights_sha256)
+        self.geo_steps = int(saved.get("geo_steps", 1))
         own = {f"backbone.{name}" for name, _ in self.adapter.named_parameters()}
         keys = set(checkpoint["state_dict"])
         if keys != own:
