@@ -82,7 +82,11 @@ class GaftCLI(LightningCLI):
         if not ckpt_path or not Path(ckpt_path).is_file():
             return
         recorded = _recorded_config(Path(ckpt_path))
-        requested = _checked(config.as_dict())
+        requested = config.as_dict()
+        trainer = requested.get("trainer") or {}
+        if "precision" in trainer:  # compared as it will run (the record holds the effective precision)
+            trainer["precision"] = effective_precision(trainer["precision"], trainer.get("accelerator"), False)
+        requested = _checked(requested)
         if recorded is None:
             return
         changed = differences(_checked(recorded), requested)
