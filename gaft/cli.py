@@ -63,10 +63,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         cause = user_error_in(error)
         if debug or cause is None:
             raise
-        message = str(cause) if not isinstance(cause, OSError) or not cause.filename else \
-            f"{cause.filename}: {cause.strerror or cause}"
-        print(f"gaft {argv[0]}: {message}\n(run with --debug for the traceback)", file=sys.stderr)
+        print(f"gaft {argv[0]}: {_describe(cause)}\n(run with --debug for the traceback)", file=sys.stderr)
         return 2
+
+
+def _describe(error: BaseException) -> str:
+    """The one line a user error becomes; file-system errors say what the path should have been."""
+    import errno
+
+    if not isinstance(error, OSError) or not error.filename:
+        return str(error)
+    expected = {errno.EEXIST: "exists and is not a folder (expected a folder, or a path to create one)",
+                errno.ENOTDIR: "a part of this path is a file (expected folders)",
+                errno.EACCES: "permission denied (expected a readable, writable location)",
+                errno.EROFS: "read-only file system (expected a writable location)",
+                errno.ENOENT: "does not exist",
+                errno.EISDIR: "is a folder (expected a file)"}
+    return f"{error.filename}: {expected.get(error.errno, error.strerror or str(error))}"
 
 
 def _dispatch(argv: list[str]) -> int:
