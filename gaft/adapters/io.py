@@ -11,8 +11,10 @@
      "training": {...}}                                                 # free-form: step, epoch, val loss
 
 The same JSON is stored in the safetensors header (metadata key ``gaft``), so a file that travels
-alone still loads. Both files are written atomically. :func:`load_adapter` refuses a file whose
-backbone or adapter config differs from what the caller asks for, and says which keys differ.
+alone still loads; when both are there they must agree (an edited ``x.json`` would otherwise rebuild
+another adapter than the one trained, e.g. with another ``alpha``). Both files are written atomically.
+:func:`load_adapter` refuses a file whose backbone or adapter config differs from what the caller asks
+for, and says which keys differ.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from safetensors.torch import save as save_safetensors_bytes
 
 from gaft.adapters.base import Adapter
 from gaft.backbone import PRESETS, BackboneConfig
+from gaft.errors import UserError
 from gaft.io import atomic_write
 from gaft.records import differences
 
@@ -39,7 +42,7 @@ METADATA_KEY = "gaft"
 ARCHITECTURE_KEYS = ("patch_size", "embed_dim", "depth", "num_heads", "img_size")
 
 
-class AdapterMismatchError(ValueError):
+class AdapterMismatchError(UserError, ValueError):
     """An adapter file does not fit the backbone or adapter config it is loaded into."""
 
 
@@ -106,14 +109,24 @@ def _read(path: Path) -> tuple[dict, dict]:
         raise AdapterMismatchError(f"adapter file {path} is not a readable safetensors file: {exc}") from exc
     side = json_path(path)
     try:
-        if side.is_file():
-            record, source = json.loads(side.read_text()), side
-        else:
-            header_len = int.from_bytes(data[:8], "little")
-            header = json.loads(data[8 : 8 + header_len])
-            record, source = json.loads(header.get("__metadata__", {}).get(METADATA_KEY, "null")), path
+        header_len = int.from_bytes(data[:8], "little")
+        header = json.loads(data[8 : 8 + header_len])
+        embedded = json.loads((header.get("__metadata__") or {}).get(METADATA_KEY, "null"))
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise AdapterMismatchError(f"adapter record of {path} is not valid JSON: {exc}") from exc
+        raise AdapterMismatchError(f"adapter record in the header of {path} is not valid JSON: {exc}") from exc
+    record, source = embedded, path
+    if side.is_file():
+        try:
+            record, source = json.loads(side.read_text()), side
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise AdapterMismatchError(f"adapter record {side} is not valid JSON: {exc}") from exc
+        if embedded is not None and record != embedded:
+            lines = differences(embedded, record, "{key}: {recorded} in the safetensors header, {requested} in "
+                                                  f"{side.name}")
+            raise AdapterMismatchError(
+                f"{side} and the record in the header of {path} disagree; the header is what was saved with the "
+                "parameters, so restore the JSON file (or delete it: the header alone suffices):\n  "
+                + "\n  ".join(lines or ["(the same keys, values of other types)"]))
     if not isinstance(record, dict) or record.get("format") != FORMAT:
         raise AdapterMismatchError(f"{source} is not a gaft adapter record (expected \"format\": \"{FORMAT}\"; "
                                    f"write adapter files with gaft.adapters.io.save_adapter)")

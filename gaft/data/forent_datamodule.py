@@ -7,10 +7,11 @@ Each item is one frame after the shared preprocessing (docs/method.md §3) with 
 
 The prior is computed in the loader workers (``prior_cache: null``) or read from the output folder of
 ``gaft prior`` (``prior_cache: DIR``); a folder whose ``prior.json`` records other prior parameters
-or other preprocessing is refused. A frame whose prior failed, or whose files cannot be read, stays
-in its batch with ``ok = False`` and W_valid ≡ 0: the Stage 1 module leaves it out of L_geo (and out of
-L_KL when its files could not be read, ``has_image = False``) and counts it (by ``reason``) in the log,
-so a bad frame never stops an epoch.
+or other preprocessing, another manifest or camera file (by sha256), or frames whose depth file has
+changed since, is refused, and so is a folder that ``gaft prior`` is still writing. A frame whose
+prior failed, or whose files cannot be read, stays in its batch with ``ok = False`` and W_valid ≡ 0:
+the Stage 1 module leaves it out of L_geo (and out of L_KL when its files could not be read,
+``has_image = False``) and counts it (by ``reason``) in the log, so a bad frame never stops an epoch.
 
 Splits: whole sequences go to validation (``val_frac`` of them, drawn with ``split_seed``); frames
 without a sequence are each their own group. Training order: a permutation per epoch drawn from
@@ -35,10 +36,22 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, default_collate
 
-from gaft.data.frame_prior import UNEXPECTED, compute_frame_prior
+from gaft.data.frame_prior import UNEXPECTED, compute_frame_prior, input_change
 from gaft.data.preprocess import normalize_rgb, preprocess
 from gaft.data.rgbd import MANIFEST, DatasetError, FrameError, TraversalSet
-from gaft.priors.cache import cache_record, prior_file, read_prior, read_record
+from gaft.priors.cache import (
+    PRIOR_JSON,
+    PriorLock,
+    PriorLockedError,
+    cache_record,
+    old_format_message,
+    parameters,
+    prior_file,
+    read_frame_entry,
+    read_index,
+    read_prior,
+    read_record,
+)
 from gaft.priors.variants import GeometricPrior, limit_blas_threads
 from gaft.records import differing_keys
 
@@ -181,11 +194,14 @@ class ForEntDataModule(pl.LightningDataModule):
         size, crop: preprocessing (docs/method.md §3); ``size`` must equal the backbone's image size.
         manifest: manifest file name inside ``root``.
         pin_memory: pin host memory (for GPU runs).
+        allow_outside_root: accept manifest paths that leave ``root`` (absolute, ``..``, a symlink out),
+            for a shared image store.
     """
 
     def __init__(self, root: str, prior: GeometricPrior, batch_size: int, val_frac: float, split_seed: int,
                  prior_cache: str | None = None, shuffle_seed: int | None = None, num_workers: int = 0,
-                 size: int = 224, crop: int = 448, manifest: str = MANIFEST, pin_memory: bool = False) -> None:
+                 size: int = 224, crop: int = 448, manifest: str = MANIFEST, pin_memory: bool = False,
+                 allow_outside_root: bool = False) -> None:
         super().__init__()
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
@@ -193,6 +209,7 @@ class ForEntDataModule(pl.LightningDataModule):
         self.batch_size, self.val_frac, self.split_seed = int(batch_size), float(val_frac), int(split_seed)
         self.shuffle_seed, self.num_workers = shuffle_seed, int(num_workers)
         self.size, self.crop, self.manifest, self.pin_memory = int(size), int(crop), manifest, pin_memory
+        self.allow_outside_root = bool(allow_outside_root)
         self.traversal: TraversalSet | None = None
         self.train_set: TraversalDataset | None = None
         self.val_set: TraversalDataset | None = None
@@ -205,31 +222,84 @@ class ForEntDataModule(pl.LightningDataModule):
         })
 
     # setup ------------------------------------------------------------------------------------
-    def check_cache(self) -> None:
-        """Refuse a ``gaft prior`` folder made with other prior parameters or preprocessing."""
+    def check_cache(self, traversal: TraversalSet) -> None:
+        """Refuse a ``gaft prior`` folder that does not hold this config's priors of ``traversal``.
+
+        Refused: a folder made with other prior parameters or preprocessing, by an older gaft, from
+        another manifest or camera file, one whose frames were computed from depth files that have
+        changed since (size, or sha256 when only the mtime moved), and one ``gaft prior`` is writing.
+        """
         cache = Path(self.prior_cache)
         if not cache.is_dir():
             raise DatasetError(f"prior_cache {cache} is not a folder (make one with 'gaft prior --data {self.root} "
                                f"--out {cache}')")
-        saved = read_record(cache)
+        try:
+            with PriorLock(cache, shared=True):
+                self._check_cache(cache, traversal)
+        except PriorLockedError:
+            raise DatasetError(f"prior_cache {cache} is being written by 'gaft prior' ({PriorLock(cache).holder()}, "
+                               f"{cache / 'prior.lock'}); train once it has finished") from None
+
+    def _check_cache(self, cache: Path, traversal: TraversalSet) -> None:
+        try:
+            saved = read_record(cache)
+        except ValueError as exc:
+            raise DatasetError(f"prior_cache: {exc}") from exc
         if saved is None:
             raise DatasetError(f"prior_cache {cache} has no prior.json: not an output folder of 'gaft prior'")
+        stale_format = old_format_message(cache / PRIOR_JSON, saved)
+        if stale_format:
+            raise DatasetError(f"prior_cache: {stale_format}")
         wanted = cache_record(self.prior.params(), self.size, self.crop)
-        if saved != wanted:
-            keys = differing_keys(saved, wanted)
-            flat_saved, flat_wanted = _flatten(saved), _flatten(wanted)
+        if parameters(saved) != wanted:
+            keys = differing_keys(parameters(saved), wanted)
+            flat_saved, flat_wanted = _flatten(parameters(saved)), _flatten(wanted)
             details = "; ".join(f"{k}: {flat_saved.get(k, '<missing>')!r} in the cache, "
                                 f"{flat_wanted.get(k, '<missing>')!r} in the config" for k in keys)
             raise DatasetError(f"prior_cache {cache / 'prior.json'} was made with other parameters ({details}); "
                                "refusing to train on a stale prior. Point prior_cache at a matching folder, rerun "
                                "'gaft prior' with these parameters, or set prior_cache: null to compute it on the fly.")
+        self._check_data(cache, saved.get("data") or {}, traversal)
+
+    def _check_data(self, cache: Path, recorded: dict, traversal: TraversalSet) -> None:
+        """The folder was made from this manifest and these camera files, and no cached frame's depth changed."""
+        current = traversal.data_record()
+        if recorded.get("manifest_sha256") != current["manifest_sha256"]:
+            made_from = recorded.get("manifest_path") or recorded.get("manifest") or "an unrecorded manifest"
+            raise DatasetError(
+                f"prior_cache {cache / PRIOR_JSON} was made from another data set: from {made_from} (sha256 "
+                f"{str(recorded.get('manifest_sha256'))[:12]}), while data.root's manifest is "
+                f"{traversal.manifest_path} (sha256 {current['manifest_sha256'][:12]}). Point prior_cache at the "
+                f"priors of this set, or run 'gaft prior --data {self.root} --out {cache}'.")
+        cameras = current["cameras"]
+        if (recorded.get("cameras") or {}) != cameras:
+            names = sorted(k for k in set(cameras) | set(recorded.get("cameras") or {})
+                           if cameras.get(k) != (recorded.get("cameras") or {}).get(k))
+            raise DatasetError(f"prior_cache {cache / PRIOR_JSON} was made with other camera files ({', '.join(names)} "
+                               f"differ from those of {self.root}); rerun 'gaft prior --data {self.root} --out "
+                               f"{cache} --overwrite true'")
+        index = read_index(cache)
+        changed = []
+        for i, frame_id in enumerate(traversal.frame_ids):
+            if not prior_file(cache, frame_id).is_file():
+                continue
+            entry = index.get(frame_id) or read_frame_entry(cache, frame_id)
+            change = "it records no input fingerprint" if not (entry and entry.get("inputs")) else \
+                input_change(entry["inputs"], traversal, i, cameras)[0]
+            if change:
+                changed.append(f"{traversal.location(i)}: frame {frame_id}: {change}")
+        if changed:
+            shown = "\n  ".join(changed[:10]) + (f"\n  ... and {len(changed) - 10} more" if len(changed) > 10 else "")
+            raise DatasetError(f"prior_cache {cache}: {len(changed)} frame(s) were computed from files that have "
+                               f"changed since:\n  {shown}\nRecompute them: 'gaft prior --data {self.root} --out "
+                               f"{cache} --overwrite true'")
 
     def setup(self, stage: str | None = None) -> None:
         if self.traversal is not None:
             return
+        traversal = TraversalSet(self.root, manifest=self.manifest, allow_outside_root=self.allow_outside_root)
         if self.prior_cache is not None:
-            self.check_cache()
-        traversal = TraversalSet(self.root, manifest=self.manifest)
+            self.check_cache(traversal)
         train, val = split_by_sequence(traversal.sequences, traversal.frame_ids, self.val_frac, self.split_seed)
         if self.prior_cache is not None:
             missing = sum(not prior_file(self.prior_cache, f).is_file() for f in traversal.frame_ids)
@@ -292,10 +362,13 @@ class ForEntDataModule(pl.LightningDataModule):
     # resumable position in the epoch ----------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
         trainer = self.trainer
-        if trainer is None:
+        if trainer is None or self._sampler is None:
             return {}
-        return {"epoch": trainer.current_epoch,
-                "batches_done": trainer.fit_loop.epoch_loop.batch_progress.current.processed}
+        # The epoch the consumed batches belong to is the sampler's (Lightning set it when that epoch began):
+        # at an epoch's end ``trainer.current_epoch`` already names the next one, whose batches are not
+        # consumed, and a resume must not skip them.
+        return {"epoch": int(self._sampler.epoch),
+                "batches_done": int(trainer.fit_loop.epoch_loop.batch_progress.current.processed)}
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         if state_dict:

@@ -16,14 +16,23 @@ import numpy as np
 
 from gaft.camera import Camera
 from gaft.data.preprocess import Preprocessed, preprocess
-from gaft.data.rgbd import FrameError, TraversalSet
-from gaft.io import write_json
+from gaft.data.rgbd import DatasetError, FrameError, TraversalSet
+from gaft.errors import UserError
+from gaft.io import file_sha256, write_json
 from gaft.priors.cache import (
+    INDEX_JSON,
     PRIOR_JSON,
     SUMMARY_JSON,
+    PriorLock,
+    PriorLockedError,
     cache_record,
+    old_format_message,
+    parameters,
     prior_file,
+    read_frame_entry,
+    read_index,
     read_record,
+    write_index,
     write_prior,
 )
 from gaft.priors.variants import GeometricPrior, PriorResult, limit_blas_threads
@@ -31,10 +40,12 @@ from gaft.records import differing_keys
 
 PREVIEW_DIR = "previews"
 UNEXPECTED = "unexpected_error"  # reason of a frame that failed in a way no reader anticipated
+NOT_COMPUTED = "not_computed"  # a frame of the set with no npz in the folder after the run
 
 
-class PriorCacheError(ValueError):
-    """The output folder cannot take this job: an unreadable prior.json, or one made with other parameters."""
+class PriorCacheError(UserError, ValueError):
+    """The output folder cannot take this job: an unreadable prior.json, one made with other parameters or by an
+    older gaft, frames whose input files changed, or another run writing it."""
 
 
 def compute_prior(prior: GeometricPrior, rgb: np.ndarray | None, depth: np.ndarray, camera: Camera,
@@ -62,56 +73,197 @@ def compute_frame_prior(dataset: TraversalSet, index: int, prior: GeometricPrior
 
 # the resumable job ----------------------------------------------------------------------------
 
+RANSAC_FAILURES = ("degenerate_seed_points", "low_inlier_fraction", "implausible_plane")
+READER_FAILURES = ("missing_file", "unreadable_file", "bad_depth_format", "size_mismatch", "bad_rgb_format",
+                   UNEXPECTED)
+MILLIMETRE_DEPTH = 50.0  # metres: a median valid depth beyond this is almost surely millimetres read as metres
+INDEX_EVERY_S = 10.0  # how often a running job rewrites inputs.json (the npz files hold the same fingerprints)
+
+
+class NothingProducedError(DatasetError):
+    """A run over a traversal set that left no valid prior at all.
+
+    ``reasons`` counts the frames by failure reason and ``hints`` says what to check; the message holds
+    both. ``summary`` is what was written to ``summary.json``.
+    """
+
+    def __init__(self, message: str, reasons: dict[str, int], hints: list[str], summary: dict | None = None) -> None:
+        super().__init__(message)
+        self.reasons, self.hints, self.summary = dict(reasons), list(hints), summary
+
+
+def prior_hints(failures: dict[str, int], frames: int, median_depth: float | None) -> list[str]:
+    """What to check, from the failures by reason over ``frames`` frames and the median valid depth (metres)."""
+    hints = []
+    if median_depth is not None and median_depth > MILLIMETRE_DEPTH:
+        hints.append(f"the median valid depth is {median_depth:.0f} m: depth values look like millimetres stored as "
+                     "metres: check depth_scale in the camera file (0.001 for millimetres)")
+    if not frames:
+        return hints
+    ransac = sum(failures.get(r, 0) for r in RANSAC_FAILURES)
+    if ransac > frames / 2:
+        hints.append(f"RANSAC found no ground plane on {ransac} of {frames} frames: check depth_scale (depth must be "
+                     "in metres; the inlier threshold is 0.02 m) and the intrinsics; a camera that does not see the "
+                     "ground in its lowest rows needs another prior (FixedPlane, DepthOnly)")
+    if failures.get("too_few_seed_points", 0) > frames / 2:
+        hints.append(f"the lowest image rows hold too little valid depth on {failures['too_few_seed_points']} of "
+                     f"{frames} frames: check depth_max, that the images are upright and that the camera sees the "
+                     "ground just ahead")
+    if failures.get("no_valid_depth", 0) > frames / 2:
+        hints.append(f"no valid depth on {failures['no_valid_depth']} of {frames} frames: check depth_scale and "
+                     "depth_max (depth at or beyond depth_max is invalid) and that the depth files hold depth")
+    unreadable = {r: failures[r] for r in READER_FAILURES if failures.get(r)}
+    if sum(unreadable.values()) > frames / 2:
+        counts = ", ".join(f"{r}: {n}" for r, n in unreadable.items())
+        hints.append(f"{sum(unreadable.values())} of {frames} frames could not be read ({counts}): check the "
+                     "manifest's paths and the camera file's width and height")
+    return hints
+
+
+def frame_inputs(dataset: TraversalSet, index: int, cameras: dict[str, str]) -> dict:
+    """Fingerprint of what frame ``index``'s prior is computed from: its depth file (path, size, mtime_ns,
+    sha256) and its camera file (path, sha256; ``cameras`` maps each camera file to its sha256).
+
+    Raises ``OSError`` when the depth file cannot be read.
+    """
+    files = dataset.files(index)
+    path = dataset.root / files["depth"]
+    stat = path.stat()
+    return {"depth": files["depth"], "size": stat.st_size, "mtime_ns": stat.st_mtime_ns, "sha256": file_sha256(path),
+            "camera": files["camera"], "camera_sha256": cameras.get(files["camera"])}
+
+
+def input_change(recorded: dict, dataset: TraversalSet, index: int,
+                 cameras: dict[str, str]) -> tuple[str | None, dict | None]:
+    """``(what changed, None)`` when frame ``index``'s inputs differ from the fingerprint ``recorded``;
+    ``(None, refreshed)`` when only the depth file's mtime moved (same size and sha256: a copy), with the
+    fingerprint to record instead; ``(None, None)`` when nothing changed.
+
+    Size and mtime_ns decide without reading the file; only a file with a new mtime and the same size
+    is hashed.
+    """
+    files = dataset.files(index)
+    for key in ("depth", "camera"):
+        if recorded.get(key) != files[key]:
+            return f"its {key} file is now {files[key]!r}, it was {recorded.get(key)!r}", None
+    if recorded.get("camera_sha256") != cameras.get(files["camera"]):
+        return f"camera file {dataset.root / files['camera']} has changed", None
+    path = dataset.root / files["depth"]
+    try:
+        stat = path.stat()
+    except OSError:
+        return f"depth file {path} no longer exists", None
+    if stat.st_size != recorded.get("size"):
+        return f"depth file {path} has changed ({recorded.get('size')} bytes then, {stat.st_size} now)", None
+    if stat.st_mtime_ns == recorded.get("mtime_ns"):
+        return None, None
+    if file_sha256(path) != recorded.get("sha256"):
+        return f"depth file {path} has changed (rewritten with other content)", None
+    return None, {**recorded, "mtime_ns": stat.st_mtime_ns}
+
 
 def compute_priors(data: str | os.PathLike, out: str | os.PathLike, prior: GeometricPrior, size: int = 224,
                    crop: int = 448, workers: int = 1, preview: int = 0, overwrite: bool = False,
-                   progress: bool = True) -> dict:
+                   allow_outside_root: bool = False, progress: bool = True) -> dict:
     """M* and W_valid of every frame of the traversal set ``data`` into ``out``; returns the summary.
 
-    Writes ``out/prior.json`` (what made the cache), one npz per frame, ``out/summary.json`` and, with
-    ``preview`` = N, N preview PNGs in ``out/previews``. Resumable: frames with an npz are skipped. A
-    folder made with other parameters is refused (:class:`PriorCacheError`) unless ``overwrite``, which
-    removes its frames first. A bad frame is counted under its reason and never stops the run. Raises
-    :class:`gaft.data.rgbd.DatasetError` for a broken set.
+    Writes ``out/prior.json`` (what made the cache), one npz per frame, ``out/inputs.json`` (each frame's
+    input fingerprint), ``out/summary.json`` and, with ``preview`` = N, N preview PNGs in ``out/previews``.
+    Resumable: frames with an npz are skipped. A frame whose depth or camera file changed since its npz
+    was written, a folder made with other parameters or by an older gaft, and a folder another run is
+    writing (``out/prior.lock``) are refused (:class:`PriorCacheError`); ``overwrite`` recomputes every
+    frame instead (removing a folder's frames first when its parameters differ). A bad frame is counted
+    under its reason and never stops the run. Raises :class:`gaft.data.rgbd.DatasetError` for a broken
+    set, and :class:`NothingProducedError` (after writing the summary) when no frame has a valid prior.
+
+    Args:
+        allow_outside_root: accept manifest paths that leave ``data`` (absolute, ``..``, a symlink out).
     """
-    dataset = TraversalSet(data)
+    dataset = TraversalSet(data, allow_outside_root=allow_outside_root)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    try:
+        lock = PriorLock(out).acquire()
+    except PriorLockedError as exc:
+        raise PriorCacheError(str(exc)) from exc
+    try:
+        return _compute_locked(dataset, out, prior, size, crop, workers, preview, overwrite, progress)
+    finally:
+        lock.release()
+
+
+def _compute_locked(dataset: TraversalSet, out: Path, prior: GeometricPrior, size: int, crop: int, workers: int,
+                    preview: int, overwrite: bool, progress: bool) -> dict:
     record = cache_record(prior.params(), size, crop)
     try:
         old = read_record(out)
     except ValueError as exc:
         raise PriorCacheError(str(exc)) from exc
-    if old is not None and old != record:
-        keys = differing_keys(old, record)
-        if not overwrite:
-            changes = ", ".join(f"{k}" for k in keys)
-            raise PriorCacheError(f"{out / PRIOR_JSON} was made with other parameters (differing: {changes}); "
-                                  "refusing to mix priors in one folder. Use another --out, or --overwrite to "
-                                  "recompute every frame.")
-        # Old frames must go before the new record is written, so the folder never claims them.
-        for path in out.glob("*.npz"):
-            path.unlink()
-        for path in (out / PREVIEW_DIR).glob("*.png"):
-            path.unlink()
-    write_json(out / PRIOR_JSON, record)
+    fresh = False
+    if old is not None:
+        stale_format = old_format_message(out / PRIOR_JSON, old)
+        keys = [] if stale_format else differing_keys(parameters(old), record)
+        if (stale_format or keys) and not overwrite:
+            raise PriorCacheError(stale_format or (
+                f"{out / PRIOR_JSON} was made with other parameters (differing: {', '.join(keys)}); refusing to mix "
+                "priors in one folder. Use another --out, or --overwrite to recompute every frame."))
+        if stale_format or keys:
+            # Old frames must go before the new record is written, so the folder never claims them.
+            for path in out.glob("*.npz"):
+                path.unlink()
+            for path in (out / PREVIEW_DIR).glob("*.png"):
+                path.unlink()
+            (out / INDEX_JSON).unlink(missing_ok=True)
+            fresh = True
 
+    data_record = {**dataset.data_record(), "manifest_path": str(dataset.manifest_path.resolve())}
+    cameras = data_record["cameras"]
+    entries = {} if fresh else read_index(out)  # frame id → {"inputs", "failure", "median_depth"}
     n = len(dataset)
     previews = set()
     if preview > 0:
         previews = {int(round(i)) for i in _spread(n, preview)}
-        (out / PREVIEW_DIR).mkdir(exist_ok=True)
-    jobs, skipped = [], 0
+    jobs, kept, changed = [], {}, []
     for i, frame_id in enumerate(dataset.frame_ids):
-        done = not overwrite and prior_file(out, frame_id).is_file()
-        skipped += done
+        done = False
+        if not overwrite and prior_file(out, frame_id).is_file():
+            entry = entries.get(frame_id) or read_frame_entry(out, frame_id)
+            if entry is not None and entry.get("inputs"):  # an npz without a fingerprint is computed again
+                change, refreshed = input_change(entry["inputs"], dataset, i, cameras)
+                if change:
+                    changed.append(f"{dataset.location(i)}: frame {frame_id}: {change}")
+                    continue
+                kept[frame_id] = {**entry, "inputs": refreshed} if refreshed else entry
+                done = True
         want_preview = i in previews and (overwrite or not (out / PREVIEW_DIR / f"{frame_id}.png").is_file())
         if not done or want_preview:
             jobs.append((i, not done, want_preview))
+    if changed:
+        shown = "\n  ".join(changed[:10]) + (f"\n  ... and {len(changed) - 10} more" if len(changed) > 10 else "")
+        raise PriorCacheError(f"{len(changed)} of {n} frames in {out} were computed from files that have changed "
+                              f"since:\n  {shown}\nRecompute with --overwrite true (every frame), or use another "
+                              "--out.")
+    if previews:
+        (out / PREVIEW_DIR).mkdir(exist_ok=True)
+    write_json(out / PRIOR_JSON, {**record, "data": data_record})
+    entries.update(kept)
+    write_index(out, entries)
 
     workers = max(1, workers)
     start = time.perf_counter()
-    results = list(_execute(jobs, str(data), prior, str(out), size, crop, workers, progress))
+    results = []
+    flushed = time.monotonic()
+    try:
+        for result in _execute(jobs, dataset, prior, str(out), size, crop, cameras, workers, progress):
+            results.append(result)
+            if result["written"]:
+                entries[result["frame"]] = {"inputs": result["inputs"], "failure": result["reason"] or "",
+                                            "median_depth": result["median_depth"]}
+                if time.monotonic() - flushed > INDEX_EVERY_S:
+                    write_index(out, entries)
+                    flushed = time.monotonic()
+    finally:
+        write_index(out, entries)
     seconds = time.perf_counter() - start
 
     written = [r for r in results if r["written"]]
@@ -120,11 +272,29 @@ def compute_priors(data: str | os.PathLike, out: str | os.PathLike, prior: Geome
         if r["status"] != "done" and (r["written"] or r["status"] == "error"):
             failures[r["reason"]] = failures.get(r["reason"], 0) + 1
     errors = sorted((r for r in results if r["status"] == "error"), key=lambda r: r["index"])
+    # every frame of the set as the folder now holds it: its npz (kept or written), else why it has none
+    reasons: dict[str, int] = {}
+    medians = []
+    error_reason = {r["frame"]: r["reason"] for r in errors}
+    for frame_id in dataset.frame_ids:
+        entry = entries.get(frame_id) if prior_file(out, frame_id).is_file() else None
+        if entry is None:
+            reason = error_reason.get(frame_id, NOT_COMPUTED)
+        else:
+            reason = entry.get("failure") or ""
+            if entry.get("median_depth") is not None:
+                medians.append(entry["median_depth"])
+        if reason:
+            reasons[reason] = reasons.get(reason, 0) + 1
+    reasons = dict(sorted(reasons.items()))
+    median_depth = round(float(np.median(medians)), 3) if medians else None
+    valid = n - sum(reasons.values())
+    hints = prior_hints(reasons, n, median_depth)
     summary = {
         "variant": prior.name,
         "frames": n,
         "done": len(written),
-        "skipped": skipped,
+        "skipped": len(kept),
         "ok": sum(r["status"] == "done" for r in written),
         "invalid_prior": sum(r["status"] == "failed" for r in written),
         "unreadable": len(errors),
@@ -133,8 +303,16 @@ def compute_priors(data: str | os.PathLike, out: str | os.PathLike, prior: Geome
         "seconds": round(seconds, 3),
         "frames_per_s": round(len(written) / seconds, 2) if seconds > 0 and written else 0.0,
         "workers": workers,
+        "valid_frames": valid,
+        "median_depth_m": median_depth,
+        "hints": hints,
     }
     write_json(out / SUMMARY_JSON, summary)
+    if n and not valid:
+        counts = ", ".join(f"{k}: {v}" for k, v in reasons.items())
+        raise NothingProducedError(
+            f"no frame of {dataset.manifest_path} has a valid prior (0 of {n}; by reason: {counts}); see "
+            f"{out / SUMMARY_JSON}" + "".join(f"\nhint: {h}" for h in hints), reasons, hints, summary)
     return summary
 
 
@@ -146,18 +324,29 @@ def _spread(n: int, k: int) -> list[float]:
 _STATE: dict = {}
 
 
-def _init_worker(root: str, prior: GeometricPrior, out_dir: str, size: int, crop: int) -> None:
+def _init_worker(dataset: TraversalSet, prior: GeometricPrior, out_dir: str, size: int, crop: int,
+                 cameras: dict[str, str]) -> None:
     limit_blas_threads(1)
-    _STATE.update(dataset=TraversalSet(root), prior=prior, out=out_dir, size=size, crop=crop)
+    _STATE.update(dataset=dataset, prior=prior, out=out_dir, size=size, crop=crop, cameras=cameras)
+
+
+def _median_depth(depth: np.ndarray) -> float | None:
+    valid = depth[depth > 0]
+    return round(float(np.median(valid)), 4) if valid.size else None
 
 
 def _work(job: tuple[int, bool, bool]) -> dict:
-    """One frame: read, preprocess, prior, write. Returns a small record; never raises for bad data."""
+    """One frame: fingerprint, read, preprocess, prior, write. Returns a small record; never raises for bad data."""
     index, write_npz, preview = job
     dataset, prior, out = _STATE["dataset"], _STATE["prior"], _STATE["out"]
     frame_id = dataset.frame_ids[index]
     start = time.perf_counter()
     record = {"index": index, "frame": frame_id, "written": write_npz}
+    try:
+        # the fingerprint comes first: a file rewritten while it is read then looks changed, never unchanged
+        inputs = frame_inputs(dataset, index, _STATE["cameras"])
+    except OSError:
+        inputs = None  # the read below reports the missing or unreadable file
     try:
         pre, result = compute_frame_prior(dataset, index, prior, _STATE["size"], _STATE["crop"])
     except FrameError as exc:
@@ -166,7 +355,7 @@ def _work(job: tuple[int, bool, bool]) -> dict:
         return {**record, "status": "error", "reason": UNEXPECTED, "written": False,
                 "message": f"{dataset.location(index)}: {type(exc).__name__}: {exc}"}
     if write_npz:
-        write_prior(out, frame_id, result.prior, result.valid, result.failure)
+        write_prior(out, frame_id, result.prior, result.valid, result.failure, inputs)
     if preview:
         from gaft.priors.preview import save_preview
 
@@ -175,17 +364,18 @@ def _work(job: tuple[int, bool, bool]) -> dict:
                                  if plane else "")
         save_preview(Path(out) / PREVIEW_DIR / f"{frame_id}.png", pre.rgb, pre.depth, result, title)
     status = "failed" if result.failure else "done"
-    return {**record, "status": status, "reason": result.failure, "message": result.detail,
-            "seconds": time.perf_counter() - start}
+    return {**record, "status": status, "reason": result.failure, "message": result.detail, "inputs": inputs,
+            "median_depth": _median_depth(pre.depth), "seconds": time.perf_counter() - start}
 
 
-def _execute(jobs, root: str, prior, out: str, size: int, crop: int, workers: int, progress: bool):
+def _execute(jobs, dataset: TraversalSet, prior, out: str, size: int, crop: int, cameras: dict[str, str],
+             workers: int, progress: bool):
     """Yield one record per job, in this process or a spawn pool; with a progress bar when ``progress``."""
     if not jobs:
         return
     with _progress_bar(progress, len(jobs)) as advance:
         if workers == 1 or len(jobs) == 1:
-            _init_worker(root, prior, out, size, crop)
+            _init_worker(dataset, prior, out, size, crop, cameras)
             for count, job in enumerate(jobs, 1):
                 result = _work(job)
                 advance(count)
@@ -195,7 +385,7 @@ def _execute(jobs, root: str, prior, out: str, size: int, crop: int, workers: in
 
         chunk = max(1, min(32, len(jobs) // (workers * 8)))
         pool = mp.get_context("spawn").Pool(workers, initializer=_init_worker,
-                                            initargs=(root, prior, out, size, crop))
+                                            initargs=(dataset, prior, out, size, crop, cameras))
         with pool:
             for count, result in enumerate(pool.imap_unordered(_work, jobs, chunksize=chunk), 1):
                 advance(count)

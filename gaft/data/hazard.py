@@ -3,7 +3,9 @@
 ``ROOT/manifest.csv`` with ``path,label,scenario[,sequence][,frame_id]``.
 
 :meth:`HazardManifest.load` validates the whole manifest before any compute and raises one
-:class:`ManifestError` that lists every problem with its file and line.
+:class:`ManifestError` that lists every problem with its file and line: among them an image whose
+header or end marker is missing (truncated), a path that leaves the root (unless
+``allow_outside_root``), and scenario names that differ only in case.
 """
 
 from __future__ import annotations
@@ -14,6 +16,10 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+
+from gaft.data.image_header import ImageHeaderError, image_header
+from gaft.data.rgbd import OUTSIDE_ROOT_HINT, RootGuard
+from gaft.errors import UserError
 
 MANIFEST_NAME = "manifest.csv"
 REQUIRED_COLUMNS = ("path", "label", "scenario")
@@ -30,7 +36,7 @@ class ManifestProblem:
         return f"{self.file}:{self.line}: {self.message}" if self.line is not None else f"{self.file}: {self.message}"
 
 
-class ManifestError(ValueError):
+class ManifestError(UserError, ValueError):
     """Every problem found in a manifest, one per line of the message (``problems`` holds them)."""
 
     def __init__(self, problems: list[ManifestProblem]) -> None:
@@ -81,18 +87,21 @@ class HazardManifest:
         return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
     @classmethod
-    def load(cls, root: str | Path, decode: bool = False) -> HazardManifest:
+    def load(cls, root: str | Path, decode: bool = False, allow_outside_root: bool = False) -> HazardManifest:
         """Read and validate ``root/manifest.csv``.
 
         Args:
             root: folder of the hazard set; paths in the manifest are relative to it.
             decode: fully decode every image to prove it is readable (slow). By default a file must
-                exist and its header must name a format OpenCV can decode.
+                exist, its header must give a size and 1 to 4 channels, and a PNG or JPEG must end with
+                its end marker (a truncated file does not).
+            allow_outside_root: accept paths that leave ``root`` (absolute, ``..``, a symlink out), for
+                a shared image store.
 
         Raises:
             ManifestError: listing every problem (missing columns, bad labels, positives without a
-                scenario, normals with one, fewer than two scenarios, duplicate paths or frame ids,
-                missing or unreadable files).
+                scenario, normals with one, fewer than two scenarios, scenarios differing only in case,
+                duplicate paths or frame ids, missing, truncated or unreadable files, paths outside the root).
         """
         root = Path(root)
         file = root / MANIFEST_NAME
@@ -118,7 +127,9 @@ class HazardManifest:
             col = {c: header.index(c) for c in (*REQUIRED_COLUMNS, *OPTIONAL_COLUMNS) if c in header}
             records = list(reader)
 
+        guard = None if allow_outside_root else RootGuard(root)
         rows: list[HazardRow] = []
+        spellings: dict[str, dict[str, int]] = {}  # casefolded scenario → spelling → its first line
         seen_path: dict[str, int] = {}
         seen_id: dict[str, int] = {}
         positive_scenarios: set[str] = set()  # counted on every positive line, even one with other problems
@@ -134,6 +145,7 @@ class HazardManifest:
             frame_id = get.get("frame_id") or path
             if label_text == "1" and scenario:
                 positive_scenarios.add(scenario)
+                spellings.setdefault(scenario.casefold(), {}).setdefault(scenario, line)
             ok = True
             if not path:
                 problems.append(ManifestProblem(name, line, "empty path"))
@@ -164,16 +176,31 @@ class HazardManifest:
                 ok = False
             else:
                 seen_id[frame_id] = line
-            if path:
+            outside = guard.problem(path) if path and guard is not None else None
+            if outside:
+                problems.append(ManifestProblem(name, line, f"path {path!r} leaves the root {root}: {outside}; "
+                                                            f"{OUTSIDE_ROOT_HINT}"))
+                ok = False
+            elif path:
                 image = root / path
                 if not image.is_file():
                     problems.append(ManifestProblem(name, line, f"file {path!r} not found under {root}"))
                     ok = False
-                elif not _readable(image, decode):
-                    problems.append(ManifestProblem(name, line, f"file {path!r} is not a readable image"))
-                    ok = False
+                else:
+                    unreadable = _unreadable(image, decode)
+                    if unreadable:
+                        problems.append(ManifestProblem(name, line, f"file {path!r} is not a readable image: "
+                                                                    f"{unreadable}"))
+                        ok = False
             if ok:
                 rows.append(HazardRow(path, int(label_text), scenario, get.get("sequence", ""), frame_id, line))
+        for spelled in spellings.values():
+            if len(spelled) > 1:
+                (first, first_line), *others = sorted(spelled.items(), key=lambda item: item[1])
+                for other, line in others:
+                    problems.append(ManifestProblem(
+                        name, line, f"scenario {other!r} differs from {first!r} (line {first_line}) only in case; "
+                                    "spell each scenario one way (LOSO would hold them out as two scenarios)"))
         declared = sorted(positive_scenarios)
         if len(declared) < 2:
             problems.append(
@@ -188,10 +215,14 @@ class HazardManifest:
         return cls(root=root, rows=rows)
 
 
-def _readable(path: Path, decode: bool) -> bool:
-    if decode:
-        return cv2.imread(str(path), cv2.IMREAD_COLOR) is not None
+def _unreadable(path: Path, decode: bool) -> str | None:
+    """Why ``path`` is not a usable image (its header, its end, or with ``decode`` its pixels), or None."""
     try:
-        return bool(cv2.haveImageReader(str(path)))  # checks the file's signature, not the pixels
-    except cv2.error:
-        return False
+        image_header(path)
+    except ImageHeaderError as exc:
+        return str(exc)
+    except OSError as exc:
+        return f"it cannot be read ({exc.strerror or exc})"
+    if decode and cv2.imread(str(path), cv2.IMREAD_COLOR) is None:
+        return "OpenCV cannot decode its pixels"
+    return None

@@ -24,7 +24,7 @@ from torch import Tensor
 from torch.utils.data import DataLoader, Dataset
 
 from gaft.data.augment import AugmentConfig, augment, variant_id
-from gaft.data.hazard import MANIFEST_NAME, HazardManifest
+from gaft.data.hazard import MANIFEST_NAME, HazardManifest, ManifestError, ManifestProblem
 from gaft.data.preprocess import normalize_rgb, preprocess
 
 
@@ -68,6 +68,31 @@ def hazard_rows(manifest: HazardManifest, variants: int) -> HazardRows:
         is_augmented=aug,
         sequence=sequence[src_row] if (sequence != "").any() else None,
     )
+
+
+def variant_id_collisions(manifest: HazardManifest, rows: HazardRows) -> list[ManifestProblem]:
+    """Frames of ``manifest`` whose id is also the id of a variant row (``f#augVV``), one problem each.
+
+    Rows are matched by frame id (features, splits, caches), so such a frame and the variant would be
+    confused; the feature file would refuse the repeated id only after the whole extraction.
+    """
+    original = rows.frame_id[~rows.is_augmented]  # [n], manifest order
+    variants = np.flatnonzero(rows.is_augmented)
+    clash = np.isin(original, rows.frame_id[variants])
+    if not clash.any():
+        return []
+    by_id = {rows.frame_id[i]: i for i in variants}
+    name = str(manifest.root / MANIFEST_NAME)
+    problems = []
+    for m in np.flatnonzero(clash):
+        frame_id = str(original[m])
+        v = by_id[frame_id]
+        source = manifest.rows[int(rows.manifest_row[v])]
+        problems.append(ManifestProblem(
+            name, manifest.rows[m].line, f"frame_id {frame_id!r} is the id of variant {int(rows.variant[v])} of "
+                                         f"frame {source.frame_id!r} (line {source.line}); ids ending in '#augNN' "
+                                         "are the variants' ids: rename the frame"))
+    return problems
 
 
 def manifest_fingerprint(manifest: HazardManifest) -> str:
@@ -130,6 +155,8 @@ class HazardDataModule(pl.LightningDataModule):
         augment_seed: seed of the variants; variant ``v`` of frame ``f`` depends on (seed, f, v) only.
         size: side of the preprocessed image (must equal the backbone's ``img_size``).
         crop: largest side of the bottom-centre square crop.
+        allow_outside_root: accept manifest paths that leave ``root`` (absolute, ``..``, a symlink out),
+            for a shared image store.
     """
 
     def __init__(
@@ -141,6 +168,7 @@ class HazardDataModule(pl.LightningDataModule):
         augment_seed: int = 0,
         size: int = 224,
         crop: int = 448,
+        allow_outside_root: bool = False,
     ) -> None:
         super().__init__()
         if variants < 0 or batch_size < 1 or num_workers < 0:
@@ -155,6 +183,7 @@ class HazardDataModule(pl.LightningDataModule):
         self.augment_seed = augment_seed
         self.size = size
         self.crop = crop
+        self.allow_outside_root = bool(allow_outside_root)
         self.augment_config = AugmentConfig(variants=max(variants, 1))
         self.manifest: HazardManifest | None = None
         self.dataset: HazardDataset | None = None
@@ -164,8 +193,12 @@ class HazardDataModule(pl.LightningDataModule):
         """Validate the manifest (every problem, with file and line, before any compute) and index the rows."""
         if self.dataset is not None:
             return
-        self.manifest = HazardManifest.load(self.root)
-        rows = hazard_rows(self.manifest, self.variants)
+        manifest = HazardManifest.load(self.root, allow_outside_root=self.allow_outside_root)
+        rows = hazard_rows(manifest, self.variants)
+        problems = variant_id_collisions(manifest, rows)
+        if problems:
+            raise ManifestError(problems)
+        self.manifest = manifest
         self.dataset = HazardDataset(self.manifest, rows, self.augment_seed, self.augment_config, self.size, self.crop)
 
     @property
@@ -228,5 +261,6 @@ class LabelledRows(Dataset):
         return out
 
 
-__all__ = ["HazardDataModule", "HazardDataset", "HazardRows", "LabelledRows", "hazard_rows", "manifest_fingerprint"]
+__all__ = ["HazardDataModule", "HazardDataset", "HazardRows", "LabelledRows", "hazard_rows", "manifest_fingerprint",
+           "variant_id_collisions"]
 

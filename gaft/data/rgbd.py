@@ -2,9 +2,13 @@
 
 Layout::
 
-    ROOT/manifest.csv    header rgb,depth[,sequence][,camera]; paths relative to ROOT
+    ROOT/manifest.csv    header rgb,depth[,sequence][,camera][,timestamp]; paths relative to ROOT
     ROOT/camera.json     fx, fy, cx, cy (or row-major 3x3 "K"), width, height, depth_scale[, depth_max]
     ROOT/...             16-bit PNG depth (metres = value * depth_scale) or .npy float32 metres; 8-bit RGB
+
+Every file a manifest names (``rgb``, ``depth``, ``camera``) must lie below ROOT once symlinks are
+resolved; an absolute path, a ``..`` that climbs out or a symlink that leaves ROOT is refused with its
+line unless the reader is given ``allow_outside_root=True`` (a shared image store).
 
 Invalid depth (0, NaN, ±inf, negative, ≥ depth_max when set) is returned as 0 in a float32 map.
 Problems that concern the whole set (manifest, camera files) raise at construction; problems of one
@@ -17,6 +21,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import logging
 import math
 import os
 from collections.abc import Iterable
@@ -27,21 +32,58 @@ import cv2
 import numpy as np
 
 from gaft.camera import Camera
-from gaft.io import atomic_write
+from gaft.errors import UserError
+from gaft.io import atomic_write, file_sha256, numpy_file_problem
+
+log = logging.getLogger(__name__)
 
 MANIFEST = "manifest.csv"
 DEFAULT_CAMERA = "camera.json"
 MANIFEST_COLUMNS = ("rgb", "depth")
-OPTIONAL_COLUMNS = ("sequence", "camera")
+OPTIONAL_COLUMNS = ("sequence", "camera", "timestamp")
+HEADER_FORM = "rgb,depth[,sequence][,camera][,timestamp]"
 RGB_SUFFIXES = (".png", ".jpg", ".jpeg")
 DEPTH_SUFFIXES = (".png", ".npy")
+CAMERA_KEYS = ("fx", "fy", "cx", "cy", "K", "width", "height", "depth_scale", "depth_max")
+OUTSIDE_ROOT_HINT = ("keep the data below the root, or allow it for a shared image store (allow_outside_root=True: "
+                     "--allow_outside_root true, --data.allow_outside_root true)")
 
 
-class DatasetError(ValueError):
+class DatasetError(UserError, ValueError):
     """A problem with the set as a whole (manifest or camera file); names the file and line or key."""
 
 
-class FrameError(ValueError):
+class RootGuard:
+    """Whether the paths a manifest names stay below its dataset root once symlinks are resolved.
+
+    Folders are resolved once each (a manifest of thousands of frames names a few folders), a file
+    only when it is itself a symlink.
+    """
+
+    def __init__(self, root: str | os.PathLike) -> None:
+        self.root = Path(root)
+        self.real = Path(os.path.realpath(self.root))
+        self._folders: dict[str, Path] = {}
+
+    def problem(self, relative: str) -> str | None:
+        """Why ``relative`` (a manifest path) leaves the root, or None when it stays inside."""
+        path = Path(relative)
+        if path.is_absolute() or relative.startswith(("/", "\\")):
+            return "it is an absolute path"
+        key = path.parent.as_posix()
+        folder = self._folders.get(key)
+        if folder is None:
+            folder = self._folders[key] = Path(os.path.realpath(self.root / path.parent))
+        target = folder / path.name
+        if os.path.islink(target):
+            target = Path(os.path.realpath(target))
+        if target.is_relative_to(self.real):
+            return None
+        how = "'..' climbs out of it" if ".." in path.parts else "a symlink leads out of it"
+        return f"{how} (it resolves to {target})"
+
+
+class FrameError(UserError, ValueError):
     """A problem with one frame's files. ``reason`` is a short code used to count failures."""
 
     def __init__(self, reason: str, message: str) -> None:
@@ -67,6 +109,7 @@ class CameraFile:
     camera: Camera
     depth: DepthEncoding
     path: str = ""
+    warnings: tuple[str, ...] = ()  # accepted but suspicious: unknown keys, a principal point off the image
 
 
 def _number(data: dict, key: str, where: str) -> float:
@@ -101,8 +144,16 @@ def load_camera(path: str | os.PathLike) -> CameraFile:
         if K[0, 1] != 0.0:
             raise DatasetError(f"{where}: key 'K' has a skew term K[0][1] = {K[0, 1]}; only skew-free pinholes "
                                "are supported")
+        if K[2].tolist() != [0.0, 0.0, 1.0] or K[1, 0] != 0.0:
+            raise DatasetError(f"{where}: key 'K' must be the row-major intrinsic matrix [[fx, 0, cx], [0, fy, cy], "
+                               f"[0, 0, 1]], got rows {K.tolist()} (transposed, or a projection matrix?)")
         fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
         names = ("K[0][0] (fx)", "K[1][1] (fy)")
+        for key, value, cell in (("fx", fx, "K[0][0]"), ("fy", fy, "K[1][1]"), ("cx", cx, "K[0][2]"),
+                                 ("cy", cy, "K[1][2]")):
+            if key in data and not math.isclose(_number(data, key, where), value, rel_tol=1e-9, abs_tol=1e-9):
+                raise DatasetError(f"{where}: key {key!r} = {data[key]} contradicts {cell} = {value} of key 'K'; "
+                                   "give either K or fx, fy, cx, cy (or the same values in both)")
     else:
         fx, fy, cx, cy = (_number(data, k, where) for k in ("fx", "fy", "cx", "cy"))
         names = ("fx", "fy")
@@ -122,7 +173,15 @@ def load_camera(path: str | os.PathLike) -> CameraFile:
         if depth_max <= 0:
             raise DatasetError(f"{where}: key 'depth_max' must be > 0 or null, got {depth_max}")
     camera = Camera(float(fx), float(fy), float(cx), float(cy), int(width), int(height))
-    return CameraFile(camera, DepthEncoding(depth_scale, depth_max), where)
+    warnings = []
+    unknown = [key for key in data if key not in CAMERA_KEYS]
+    if unknown:
+        warnings.append(f"{where}: unknown key(s) {', '.join(map(repr, unknown))} ignored (a camera file holds "
+                        f"{', '.join(CAMERA_KEYS)})")
+    if not (-0.5 <= cx <= width - 0.5 and -0.5 <= cy <= height - 0.5):
+        warnings.append(f"{where}: principal point (cx, cy) = ({cx:g}, {cy:g}) lies outside the {int(width)}x"
+                        f"{int(height)} image (intrinsics of another resolution?)")
+    return CameraFile(camera, DepthEncoding(depth_scale, depth_max), where, tuple(warnings))
 
 
 def write_camera(path: str | os.PathLike, camera: Camera, depth: DepthEncoding = DepthEncoding()) -> None:
@@ -155,8 +214,16 @@ def read_depth(path: str | os.PathLike, encoding: DepthEncoding) -> np.ndarray:
         if not path.is_file():
             raise FrameError("missing_file", f"depth file {path} does not exist")
         try:
+            problem = numpy_file_problem(path, "npy")
+            if problem:
+                raise FrameError("unreadable_file", f"depth file {path} is not a readable .npy array: {problem}")
             raw = np.load(path, allow_pickle=False)
-        except (OSError, ValueError, EOFError) as exc:
+        except (OSError, EOFError) as exc:
+            raise FrameError("unreadable_file", f"depth file {path} is not a readable .npy array: {exc}") from exc
+        except ValueError as exc:
+            if "allow_pickle" in str(exc):
+                raise FrameError("bad_depth_format", f"depth file {path} holds Python objects (an object array, "
+                                                     "never unpickled); expected a 2-D float array of metres") from exc
             raise FrameError("unreadable_file", f"depth file {path} is not a readable .npy array: {exc}") from exc
         if raw.ndim != 2 or not np.issubdtype(raw.dtype, np.floating):
             raise FrameError("bad_depth_format", f"depth file {path}: expected a 2-D float array of metres, "
@@ -209,6 +276,9 @@ class TraversalFrame:
     depth_path: Path
 
 
+_WARNED: set[str] = set()
+
+
 @dataclass(frozen=True)
 class _Row:
     line: int
@@ -224,14 +294,20 @@ class TraversalSet:
     The manifest and every camera file it names are validated at construction (all problems are
     reported together, with file and line). Frame files are read by :meth:`frame`; a missing or
     broken file raises :class:`FrameError` naming the file and its manifest line. With
-    ``check_files=True`` missing files are reported at construction as well.
+    ``check_files=True`` missing files are reported at construction as well. A path that leaves
+    ``root`` (absolute, ``..``, a symlink out) is refused unless ``allow_outside_root``.
     """
 
-    def __init__(self, root: str | os.PathLike, manifest: str = MANIFEST, check_files: bool = False) -> None:
+    def __init__(self, root: str | os.PathLike, manifest: str = MANIFEST, check_files: bool = False,
+                 allow_outside_root: bool = False) -> None:
         self.root = Path(root)
         self.manifest_path = self.root / manifest
+        self.allow_outside_root = bool(allow_outside_root)
         self._rows = self._read_manifest()
         self._cameras = self._load_cameras()
+        for warning in set(self.warnings) - _WARNED:  # once per process, however often the set is opened
+            _WARNED.add(warning)
+            log.warning("%s", warning)
         problems = self._duplicate_ids()
         if check_files:
             problems += [f"{self.manifest_path}, line {r.line}: {col} file {self.root / p} does not exist"
@@ -248,14 +324,15 @@ class TraversalSet:
             reader = csv.reader(f)
             header = next(reader, None)
             if header is None:
-                raise DatasetError(f"{path}: empty file, expected a header line 'rgb,depth[,sequence][,camera]'")
+                raise DatasetError(f"{path}: empty file, expected a header line {HEADER_FORM!r}")
             header = [h.strip() for h in header]
             missing = [c for c in MANIFEST_COLUMNS if c not in header]
             unknown = [c for c in header if c not in MANIFEST_COLUMNS + OPTIONAL_COLUMNS]
             if missing or unknown or len(set(header)) != len(header):
-                raise DatasetError(f"{path}, line 1: header {','.join(header)!r} must be 'rgb,depth[,sequence]"
-                                   f"[,camera]' (missing: {missing or 'none'}, unknown: {unknown or 'none'})")
+                raise DatasetError(f"{path}, line 1: header {','.join(header)!r} must be {HEADER_FORM!r} "
+                                   f"(missing: {missing or 'none'}, unknown: {unknown or 'none'})")
             col = {name: header.index(name) for name in header}
+            guard = None if self.allow_outside_root else RootGuard(self.root)
             rows, problems = [], []
             for values in reader:
                 line = reader.line_num
@@ -272,10 +349,16 @@ class TraversalSet:
                     problems.append(f"{path}, line {line}: rgb {get['rgb']!r} must be one of {RGB_SUFFIXES}")
                 if get["depth"] and Path(get["depth"]).suffix.lower() not in DEPTH_SUFFIXES:
                     problems.append(f"{path}, line {line}: depth {get['depth']!r} must be one of {DEPTH_SUFFIXES}")
+                for name in (n for n in ("rgb", "depth", "camera") if guard is not None and get.get(n)):
+                    outside = guard.problem(get[name])
+                    if outside:
+                        problems.append(f"{path}, line {line}: {name} path {get[name]!r} leaves the dataset root "
+                                        f"{self.root}: {outside}")
                 rows.append(_Row(line, get["rgb"], get["depth"], get.get("sequence", ""),
                                  get.get("camera") or DEFAULT_CAMERA))
         if problems:
-            raise DatasetError(f"{len(problems)} problem(s) in {path}:\n  " + "\n  ".join(problems))
+            hint = f"\n({OUTSIDE_ROOT_HINT})" if any("leaves the dataset root" in p for p in problems) else ""
+            raise DatasetError(f"{len(problems)} problem(s) in {path}:\n  " + "\n  ".join(problems) + hint)
         if not rows:
             raise DatasetError(f"{path}: no frames listed")
         return rows
@@ -322,6 +405,29 @@ class TraversalSet:
 
     def camera_file(self, i: int) -> CameraFile:
         return self._cameras[self._rows[i].camera]
+
+    def files(self, i: int) -> dict[str, str]:
+        """Paths of frame ``i``'s files as the manifest gives them (relative to the root): rgb, depth, camera."""
+        row = self._rows[i]
+        return {"rgb": row.rgb, "depth": row.depth, "camera": row.camera}
+
+    @property
+    def camera_files(self) -> dict[str, CameraFile]:
+        """Every camera file the manifest names, by its path relative to the root."""
+        return dict(self._cameras)
+
+    @property
+    def warnings(self) -> list[str]:
+        """What the camera files hold that is accepted but suspicious (unknown keys, principal point off the image)."""
+        return [w for name in sorted(self._cameras) for w in self._cameras[name].warnings]
+
+    def data_record(self) -> dict:
+        """What identifies the set's content for a cache made from it: the manifest's and camera files' sha256.
+
+        Contents, not modification times: a copy of the set (to a local disk) is the same set.
+        """
+        return {"manifest": self.manifest_path.name, "manifest_sha256": file_sha256(self.manifest_path),
+                "cameras": {name: file_sha256(self.root / name) for name in sorted(self._cameras)}}
 
     def location(self, i: int) -> str:
         return f"{self.manifest_path}, line {self._rows[i].line}"
@@ -396,6 +502,11 @@ def index_folder(root: str | os.PathLike, rgb_dir: str = "rgb", depth_dir: str =
     for what, folder in folders.items():
         if not folder.is_dir():
             raise DatasetError(f"{what} folder {folder} does not exist")
+    real_rgb, real_depth = (Path(os.path.realpath(folder)) for folder in folders.values())
+    if real_rgb.is_relative_to(real_depth) or real_depth.is_relative_to(real_rgb):
+        how = "are the same folder" if real_rgb == real_depth else "are nested (one folder holds the other)"
+        raise DatasetError(f"rgb_dir {rgb_dir!r} and depth_dir {depth_dir!r} {how}: {real_rgb}, {real_depth}; "
+                           "RGB and depth files must lie in separate folders (e.g. rgb/ and depth/)")
     rgb, amb_rgb = _files_by_key(root, folders["rgb"], RGB_SUFFIXES)
     depth, amb_depth = _files_by_key(root, folders["depth"], DEPTH_SUFFIXES)
     keys = sorted(set(rgb) & set(depth))

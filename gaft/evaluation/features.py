@@ -29,14 +29,15 @@ from typing import Any
 
 import numpy as np
 
-from gaft.io import atomic_open
+from gaft.errors import UserError
+from gaft.io import atomic_open, numpy_file_problem
 
 REQUIRED_KEYS = ("features", "label", "scenario", "source", "is_augmented", "frame_id")
 OPTIONAL_KEYS = ("sequence", "meta_json")
 STRING_KEYS = ("scenario", "source", "frame_id", "sequence")
 
 
-class FeatureFileError(ValueError):
+class FeatureFileError(UserError, ValueError):
     """A feature file or table breaks the schema; the message names the key and what was expected."""
 
 
@@ -69,8 +70,10 @@ class FeatureTable:
     def _coerce_and_check(self) -> list[str]:
         problems: list[str] = []
         features = np.asarray(self.features)
-        if features.ndim != 2 or not np.issubdtype(features.dtype, np.number):
-            return [f"key 'features' must be a float array [N, D], got dtype {features.dtype} shape {features.shape}"]
+        if features.ndim != 2 or features.dtype.kind not in "fiu":
+            kind = " (complex: the imaginary part would be dropped)" if features.dtype.kind == "c" else ""
+            return [f"key 'features' must be a real float array [N, D], got dtype {features.dtype}{kind} shape "
+                    f"{features.shape}"]
         self.features = features.astype(np.float32, copy=False)
         n = features.shape[0]
         for key in ("label", "scenario", "source", "is_augmented", "frame_id", "sequence"):
@@ -95,7 +98,8 @@ class FeatureTable:
         label = np.asarray(self.label)
         if label.dtype.kind not in "biu" or not np.isin(label, (0, 1)).all():
             bad = ~np.isin(label, (0, 1)) if label.dtype.kind in "biuf" else np.ones(n, bool)
-            problems.append(f"key 'label' must be 0 or 1 (integers), got dtype {label.dtype} in {_rows(bad)}")
+            where = f" in {_rows(bad)}" if bad.any() else " (values 0 and 1, but not stored as integers)"
+            problems.append(f"key 'label' must be 0 or 1 (integers), got dtype {label.dtype}{where}")
             return problems
         self.label = label.astype(np.int8)
         aug = np.asarray(self.is_augmented)
@@ -143,6 +147,12 @@ class FeatureTable:
                     rows = _rows(bad, fid)
                     problems.append(f"variants must carry their source's label and scenario; differ in {rows}")
         scenarios = np.unique(scen[pos & orig])
+        by_folded: dict[str, list[str]] = {}  # a handful of scenario names
+        for name in scenarios.tolist():
+            by_folded.setdefault(name.casefold(), []).append(name)
+        for spellings in (v for v in by_folded.values() if len(v) > 1):
+            problems.append(f"key 'scenario': {', '.join(map(repr, spellings))} differ only in case; spell each "
+                            "scenario one way (LOSO would hold them out as separate scenarios)")
         if not problems and len(scenarios) < 2:
             problems.append(
                 f"key 'scenario': LOSO needs at least two scenarios among original positives, found "
@@ -193,6 +203,9 @@ def load_features(path: str | Path) -> FeatureTable:
     if not path.is_file():
         raise FeatureFileError(f"{path}: feature file not found")
     try:
+        problem = numpy_file_problem(path, "npz")
+        if problem:
+            raise FeatureFileError(f"{path}: not a readable .npz feature file: {problem}")
         archive = np.load(path, allow_pickle=False)
     except (OSError, ValueError, zipfile.BadZipFile) as err:
         raise FeatureFileError(f"{path}: not a readable .npz feature file ({err})") from err
@@ -221,6 +234,9 @@ def load_features(path: str | Path) -> FeatureTable:
             raise FeatureFileError(f"{path}: key 'meta_json' is not valid JSON ({err.msg})") from err
         if not isinstance(meta, dict):
             raise FeatureFileError(f"{path}: key 'meta_json' must hold a JSON object, got {type(meta).__name__}")
+    if arrays["features"].ndim == 2 and arrays["features"].shape[1] == 0:  # a table of rows alone is no feature file
+        raise FeatureFileError(f"{path}: key 'features' must have at least one column (D >= 1), got shape "
+                               f"{arrays['features'].shape}")
     return FeatureTable(**arrays, meta=meta, origin=str(path))
 
 
