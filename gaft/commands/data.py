@@ -1,6 +1,7 @@
 """``gaft data``: dataset helpers.
 
 - ``gaft data index ROOT``: pair RGB and depth files with the same stem into ROOT/manifest.csv;
+- ``gaft data check ROOT``: statistics of a traversal or hazard set and what will go wrong with it;
 - ``gaft data import-bag BAG... --out ROOT``: ROS 1/2 bags → the Stage 1 RGB-D layout;
 - ``gaft data hazard-set --bags BAG... --events events.csv --out ROOT``: bags and verified interventions →
   the Stage 2 hazard set (``--propose_from TOPIC`` writes candidate events to verify instead).
@@ -210,9 +211,46 @@ def hazard_run(cfg) -> int:
     return 0
 
 
+# check ------------------------------------------------------------------------------------------------
+
+
+def check_arguments(parser) -> None:
+    from gaft.data.check import check_dataset
+    from gaft.priors.variants import GeometricPrior
+
+    parser.description = (
+        "Statistics of a data set before training. A traversal set: frames, sequences, missing files, each camera "
+        "file and what is suspicious in it, and on a sample of frames the share of valid depth, the depth range, "
+        "unreadable frames and the prior's failures by reason, with hints (e.g. depth in millimetres read as "
+        "metres). A hazard set: validated as Stage 2 validates it, with its counts and image sizes. Exits non-zero "
+        "when the set cannot be used.")
+    parser.add_argument("root", help="traversal set or hazard set folder (holds manifest.csv)")
+    parser.add_argument("--prior", type=GeometricPrior, default={"class_path": "gaft.priors.variants.Proximity"},
+                        help="prior variant tried on the sample (class_path + init_args; default: Proximity)")
+    parser.add_function_arguments(check_dataset, nested_key=None, skip={"root", "prior"})
+
+
+def check_run(cfg) -> int:
+    import inspect
+
+    from gaft.data.check import check_dataset
+    from gaft.data.hazard import ManifestError
+    from gaft.data.rgbd import DatasetError
+
+    options = {name: cfg[name] for name in list(inspect.signature(check_dataset).parameters)[1:] if name in cfg}
+    try:
+        result = check_dataset(cfg.root, **options)
+    except (DatasetError, ManifestError) as exc:
+        return _fail("check", exc)
+    print(result.text())
+    return 0 if result.ok else 1
+
+
 VERBS = {
     "index": Verb("write ROOT/manifest.csv pairing RGB and depth files with the same stem", index_arguments,
                   index_run),
+    "check": Verb("statistics of a traversal or hazard set before training, and what will go wrong with it",
+                  check_arguments, check_run),
     "import-bag": Verb("import ROS 1/2 bags into the Stage 1 RGB-D layout (manifest, camera.json, rgb/, depth/)",
                        import_arguments, import_run),
     "hazard-set": Verb("build the Stage 2 hazard set from bags and verified interventions (or propose candidates)",
