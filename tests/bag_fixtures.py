@@ -197,18 +197,31 @@ def scene(rng: np.random.Generator, size=SIZE) -> tuple[np.ndarray, np.ndarray]:
     return rgb, metres
 
 
+def ground_depth(size=SIZE, k=K, height: float = 0.5, pitch_deg: float = 25.0) -> np.ndarray:
+    """Depth in metres of flat ground seen by a camera ``height`` above it, pitched down; 0 above the horizon."""
+    width, h = size
+    theta = np.deg2rad(pitch_deg)
+    v = (np.arange(h, dtype=np.float64)[:, None] - k[5]) / k[4]
+    across = np.cos(theta) * v + np.sin(theta)  # [h, 1] down-component of each row's ray (z = 1)
+    metres = np.where(across > 1e-3, height / np.maximum(across, 1e-3), 0.0)
+    metres = np.broadcast_to(metres, (h, width)).copy()
+    metres[metres > 8.0] = 0.0
+    return metres
+
+
 def record(path: Path, ros2: bool, colour: str = "rgb8", depth: str = "16UC1", frames: int = 6,
            storage: str = "sqlite3", compression: str | None = None, period_ms: float = 100.0,
            jitter_ms: float = 4.0, drop_depth: tuple[int, ...] = (), extra: list | None = None,
            info: dict | None = None, seed: int = 0, size=SIZE, depth_size=None, zero_stamps: bool = False,
-           corrupt: tuple[int, ...] = ()) -> Recording:
+           corrupt: tuple[int, ...] = (), ground: bool = False) -> Recording:
     """A traversal of ``frames`` colour + depth messages at 1 / period, camera_info with each colour image.
 
     Header stamps jitter by up to ``jitter_ms``; the bag receives each message 20-40 ms after its stamp.
     Depth messages listed in ``drop_depth`` are left out (their colour image then has no partner).
     ``info`` overrides camera_info arguments (size, k, d, model); ``extra`` adds (topic, ns, msg) items.
     ``depth_size`` gives depth another size than colour; ``zero_stamps`` publishes header stamps of 0;
-    compressed colour messages listed in ``corrupt`` are cut short.
+    compressed colour messages listed in ``corrupt`` are cut short; ``ground`` gives every frame the depth of
+    flat ground (:func:`ground_depth`), on which the geometric prior succeeds.
     """
     rng = np.random.default_rng(seed)
     ts = typestore(ros2)
@@ -221,6 +234,8 @@ def record(path: Path, ros2: bool, colour: str = "rgb8", depth: str = "16UC1", f
         rgb, metres = scene(rng, size)
         if depth_size is not None:
             metres = scene(rng, depth_size)[1]
+        if ground:
+            metres = ground_depth(depth_size or size)
         stamp_rgb, stamp_depth = (0, 0) if zero_stamps else (t_rgb, t_depth)
         msg, truth, payload = _colour_message(ts, stamp_rgb, rgb, colour, ros2)
         if i in corrupt:

@@ -227,8 +227,8 @@ def test_imported_set_loads_through_the_stage1_datamodule_and_gaft_prior(tmp_pat
     from gaft.data.forent_datamodule import ForEntDataModule
     from gaft.priors import Proximity
 
-    record(tmp_path / "a.bag", False, frames=4)
-    record(tmp_path / "b", True, "jpeg", "compressedDepth", frames=4, seed=1)
+    record(tmp_path / "a.bag", False, frames=4, ground=True)  # depth of flat ground: RANSAC finds its plane
+    record(tmp_path / "b", True, "jpeg", "compressedDepth", frames=4, seed=1, ground=True)
     root = tmp_path / "set"
     import_bags([tmp_path / "a.bag", tmp_path / "b"], root, config())
     dm = ForEntDataModule(str(root), Proximity(), batch_size=2, val_frac=0.5, split_seed=0)
@@ -238,7 +238,7 @@ def test_imported_set_loads_through_the_stage1_datamodule_and_gaft_prior(tmp_pat
     assert batch["image"].shape == (2, 3, 224, 224)
     assert main(["prior", "--data", str(root), "--out", str(tmp_path / "prior")]) == 0
     summary = json.loads((tmp_path / "prior" / "summary.json").read_text())
-    assert summary["frames"] == 8 and summary["unreadable"] == 0
+    assert summary["frames"] == 8 and summary["unreadable"] == 0 and summary["ok"] == 8
 
 
 @needs_ros
