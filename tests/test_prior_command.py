@@ -98,3 +98,10 @@ def test_bad_arguments(dataset, tmp_path, capsys):
     assert "nope" in capsys.readouterr().err
     assert main(["prior", "--data", str(tmp_path), "--out", out]) == 2
     assert "manifest" in capsys.readouterr().err
+
+
+def test_a_prior_run_without_a_valid_frame_exits_non_zero_with_the_reasons(tmp_path, capsys):
+    root = write_set(tmp_path / "flat", [(np.zeros((240, 320, 3), np.uint8), np.zeros((240, 320)))] * 3, QVGA)
+    assert main(["prior", "--data", str(root), "--out", str(tmp_path / "p")]) == 2
+    captured = capsys.readouterr()
+    assert "0 valid" in captured.out and "no_valid_depth" in captured.err

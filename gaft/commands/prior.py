@@ -37,12 +37,16 @@ def _fail(message: str) -> int:
 def run(cfg) -> int:
     from pathlib import Path
 
-    from gaft.data.frame_prior import PriorCacheError, compute_priors
+    from gaft.data.frame_prior import NothingProducedError, PriorCacheError, compute_priors
     from gaft.data.rgbd import DatasetError
 
     try:
         summary = compute_priors(cfg.data, cfg.out, cfg.prior, size=cfg.size, crop=cfg.crop, workers=cfg.workers,
-                                 preview=cfg.preview, overwrite=cfg.overwrite)
+                                 preview=cfg.preview, overwrite=cfg.overwrite,
+                                 allow_outside_root=cfg.allow_outside_root)
+    except NothingProducedError as exc:  # the run's report first, then why it produced nothing
+        _report(exc.summary, Path(cfg.out))
+        return _fail(str(exc))
     except (DatasetError, PriorCacheError) as exc:
         return _fail(str(exc))
     _report(summary, Path(cfg.out))
@@ -60,3 +64,5 @@ def _report(summary: dict, out) -> None:
         print(f"  {error['frame']}: {error['message']}", file=sys.stderr)
     if summary["unreadable"] > 10:
         print(f"  ... {summary['unreadable'] - 10} more in summary.json", file=sys.stderr)
+    for hint in summary.get("hints", []):
+        print(f"hint: {hint}", file=sys.stderr)
