@@ -147,11 +147,10 @@ def test_frozen_controls_differ_from_rollout_only_by_pooling_method_and_folders(
     assert model["pooling"][0] == pooling
     assert sorted(model["pooling"]) == sorted(rollout["model"]["init_args"]["pooling"])  # one cached forward
     assert model["method"] == name and model["out_dir"] == f"runs/probe/{name}"
-    assert control["trainer"]["default_root_dir"] == f"runs/probe/{name}"
+    assert model["cache_dir"] == "{out_dir}/cache"  # nothing is written outside the output folder by default
     for config in (rollout, control):
         for key in ("pooling", "method", "out_dir"):
             config["model"]["init_args"].pop(key)
-        config["trainer"].pop("default_root_dir")
     assert control == rollout
 
 
@@ -166,8 +165,12 @@ def test_a_frozen_control_runs_alone(tmp_path, tiny, one_thread):
                    "--model.protocol.probe.steps", "50", "--model.protocol.tensorboard", "false",
                    "--model.protocol.progress", "false", "--model.cache_dir", "null",
                    "--trainer.accelerator", "cpu", "--trainer.enable_progress_bar", "false"])
-    summary = json.loads((tmp_path / "runs" / "probe" / "frozen_cls" / "summary.json").read_text())
+    out = tmp_path / "runs" / "probe" / "frozen_cls"
+    summary = json.loads((out / "summary.json").read_text())
     assert summary["method"] == "frozen_cls" and summary["pooling"] == "cls"
+    assert (out / "config.yaml").is_file()  # the run's config lands in its own output folder
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["runs"] and sorted(
+        p.name for p in (tmp_path / "runs").iterdir()) == ["probe"]  # and nothing else is written
     assert "group" not in summary  # the report files frozen_cls under Table 3's pooling rows by its name
 
 

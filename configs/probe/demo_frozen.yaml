@@ -13,7 +13,6 @@ trainer:
   precision: 32-true
   logger: false
   enable_checkpointing: false
-  default_root_dir: runs/probe/demo_frozen
 model:
   class_path: gaft.modules.extractor.HazardFeatureExtractor
   init_args:
@@ -26,7 +25,6 @@ model:
     method: demo_frozen
     run: null
     out_dir: runs/probe/demo_frozen
-    cache_dir: runs/cache/features
     protocol:
       repetitions: 5
       seed: 0

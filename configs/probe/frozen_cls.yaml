@@ -1,7 +1,8 @@
 # Stage 2 pooling control (Table 3 "Frozen pooling", CLS; paper F2 0.0095): frozen DINOv2 ViT-S/14, one vector
 # per frame from the CLS token instead of rollout pooling, the same probe and 50 repetitions of LOSO. This
 # file equals frozen_rollout.yaml except for pooling, method and the output folders (a test checks it). All
-# three poolings share one cached forward: after frozen_rollout.yaml it reads the feature cache only.
+# three poolings share one cached forward when they share a feature cache (--model.cache_dir DIR, as a study
+# does): after frozen_rollout.yaml it reads the cache only.
 #
 #   gaft test --config configs/probe/frozen_cls.yaml --data.root HAZARD_DIR \
 #             --model.backbone.weights dinov2_vits14_pretrain.pth
@@ -11,7 +12,6 @@ trainer:
   precision: 32-true
   logger: false
   enable_checkpointing: false
-  default_root_dir: runs/probe/frozen_cls  # config.yaml of the run lands here
 model:
   class_path: gaft.modules.extractor.HazardFeatureExtractor
   init_args:
@@ -24,7 +24,6 @@ model:
     method: frozen_cls
     run: null
     out_dir: runs/probe/frozen_cls
-    cache_dir: runs/cache/features
     protocol:
       repetitions: 50
       seed: 0

@@ -1,8 +1,8 @@
 # Stage 2 pooling control (Table 3 "Frozen pooling", mean patch; paper F2 0.0588): frozen DINOv2 ViT-S/14, one
 # vector per frame from the mean of the patch tokens instead of rollout pooling, the same probe and 50
 # repetitions of LOSO. This file equals frozen_rollout.yaml except for pooling, method and the output folders
-# (a test checks it). All three poolings share one cached forward: after frozen_rollout.yaml it reads the
-# feature cache only.
+# (a test checks it). All three poolings share one cached forward when they share a feature cache
+# (--model.cache_dir DIR, as a study does): after frozen_rollout.yaml it reads the cache only.
 #
 #   gaft test --config configs/probe/frozen_mean.yaml --data.root HAZARD_DIR \
 #             --model.backbone.weights dinov2_vits14_pretrain.pth
@@ -12,7 +12,6 @@ trainer:
   precision: 32-true
   logger: false
   enable_checkpointing: false
-  default_root_dir: runs/probe/frozen_mean  # config.yaml of the run lands here
 model:
   class_path: gaft.modules.extractor.HazardFeatureExtractor
   init_args:
@@ -25,7 +24,6 @@ model:
     method: frozen_mean
     run: null
     out_dir: runs/probe/frozen_mean
-    cache_dir: runs/cache/features
     protocol:
       repetitions: 50
       seed: 0

@@ -1,19 +1,18 @@
 # Stage 2, the frozen baseline (Table 1 "frozen", Table 3 "rollout"): frozen DINOv2 ViT-S/14, patch tokens
 # pooled by attention rollout, affine focal-loss probe, 50 repetitions of leave-one-scenario-out.
-# Features of every pooling in `pooling` are cached, so the `mean` / `cls` controls (frozen_mean.yaml,
-# frozen_cls.yaml) reuse this forward:
+# Features of every pooling in `pooling` are cached (in OUT/cache, or a shared --model.cache_dir DIR), so
+# the `mean` / `cls` controls (frozen_mean.yaml, frozen_cls.yaml) given the same cache reuse this forward:
 #
 #   gaft test --config configs/probe/frozen_rollout.yaml --data.root HAZARD_DIR \
-#             --model.backbone.weights dinov2_vits14_pretrain.pth
+#             --model.backbone.weights dinov2_vits14_pretrain.pth --model.cache_dir runs/cache/features
 #   gaft test --config configs/probe/frozen_mean.yaml --data.root HAZARD_DIR \
-#             --model.backbone.weights dinov2_vits14_pretrain.pth
+#             --model.backbone.weights dinov2_vits14_pretrain.pth --model.cache_dir runs/cache/features
 trainer:
   accelerator: auto
   devices: 1
   precision: 32-true
   logger: false
   enable_checkpointing: false
-  default_root_dir: runs/probe/frozen_rollout  # config.yaml of the run lands here
 model:
   class_path: gaft.modules.extractor.HazardFeatureExtractor
   init_args:
@@ -26,7 +25,6 @@ model:
     method: frozen_rollout
     run: null
     out_dir: runs/probe/frozen_rollout
-    cache_dir: runs/cache/features
     protocol:
       repetitions: 50
       seed: 0

@@ -11,7 +11,6 @@ trainer:
   precision: 32-true
   logger: false
   enable_checkpointing: false
-  default_root_dir: runs/probe/gaft
 model:
   class_path: gaft.modules.extractor.HazardFeatureExtractor
   init_args:
@@ -25,7 +24,6 @@ model:
     # method: required, e.g. --model.method gaft_qkv_mlp (the report's tables are keyed by it)
     run: null  # --model.run N: the Stage-1 seed
     out_dir: runs/probe/{method}/run{run}
-    cache_dir: runs/cache/features
     protocol:
       repetitions: 50
       seed: 0

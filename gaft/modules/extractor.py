@@ -44,7 +44,9 @@ class HazardFeatureExtractor(pl.LightningModule):
         protocol: protocol settings (repetitions, seed, folds, beta, normal_split_by, chunk, probe).
         run: Stage-1 run index (seed) of the adapter, recorded for pairing; ``None`` for frozen.
         out_dir: output folder; may use ``{method}``, ``{run}`` and ``{pooling}`` (the primary pooling).
-        cache_dir: feature cache folder; ``None`` computes the features every time.
+        cache_dir: feature cache folder; may use ``{out_dir}`` (default: ``OUT/cache``, inside the output folder).
+            Give several evaluations of one backbone the same folder (a study does) so that they share one
+            backbone forward; ``None`` computes the features every time.
         require_adapter: refuse to run without ``adapter`` (set by configs of adapted methods).
         group, setting: ablation family and value of this run (``beta_kl`` / ``0.001``, ``rank`` / ``8``,
             ``prior`` / ``height_band``, ``pooling`` / ``cls``), recorded in ``summary.json`` for Table 3;
@@ -60,7 +62,7 @@ class HazardFeatureExtractor(pl.LightningModule):
         protocol: ProtocolConfig | None = None,
         run: int | None = None,
         out_dir: str = "runs/probe/{method}",
-        cache_dir: str | None = None,
+        cache_dir: str | None = "{out_dir}/cache",
         require_adapter: bool = False,
         group: str | None = None,
         setting: str | int | float | None = None,
@@ -85,7 +87,7 @@ class HazardFeatureExtractor(pl.LightningModule):
         self.protocol = ProtocolConfig.coerce(protocol)
         self.adapter_file = adapter
         self.run_index = run
-        self.cache_dir = cache_dir
+        self.cache_dir = cache_dir  # may name {out_dir}: resolved below
         if adapter is None:
             self.adapter = None
             self.backbone = self.backbone_config.build()
@@ -99,6 +101,8 @@ class HazardFeatureExtractor(pl.LightningModule):
         self.backbone.requires_grad_(False)
         self.backbone.eval()
         self.out_dir = self._format_out_dir(out_dir)
+        if self.cache_dir is not None:
+            self.cache_dir = self.cache_dir.format(out_dir=self.out_dir)
         self.images_forwarded = 0  # images that went through the backbone in this process
         self._buffers: dict[str, list[Tensor]] = {}
         self._gathered: dict[str, np.ndarray] | None = None
