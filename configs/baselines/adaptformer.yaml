@@ -14,7 +14,6 @@
 method: adaptformer
 seed: 0
 out_dir: runs/baselines/{method}/run{run}
-cache_dir: runs/cache/features
 retrain_every_repetition: true
 tensorboard: true
 backbone:

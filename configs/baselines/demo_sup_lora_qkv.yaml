@@ -9,7 +9,6 @@
 method: sup_lora_qkv
 seed: 0
 out_dir: runs/baselines/demo_{method}/run{run}
-cache_dir: runs/cache/features
 retrain_every_repetition: true
 tensorboard: true
 backbone:

@@ -93,7 +93,8 @@ class SupervisedBaseline:
             repetition 0 (cheaper, and leaky: see the module docstring).
         seed: run index: seeds adapter init and data order, names the run for pairing.
         out_dir: output folder; may use ``{method}`` and ``{run}`` (the seed).
-        cache_dir: feature cache folder (:mod:`gaft.evaluation.cache`); ``None`` extracts every time.
+        cache_dir: feature cache folder (:mod:`gaft.evaluation.cache`); may use ``{out_dir}`` (default
+            ``OUT/cache``, inside the output folder); ``None`` extracts every time.
         tensorboard: write each pair's training curve under its ``models/`` folder.
     """
 
@@ -110,7 +111,7 @@ class SupervisedBaseline:
         retrain_every_repetition: bool = True,
         seed: int = 0,
         out_dir: str = "runs/baselines/{method}/run{run}",
-        cache_dir: str | None = None,
+        cache_dir: str | None = "{out_dir}/cache",
         tensorboard: bool = True,
     ) -> None:
         if not method or not isinstance(method, str):
@@ -136,7 +137,7 @@ class SupervisedBaseline:
         self.retrain_every_repetition = bool(retrain_every_repetition)
         self.seed = int(seed)
         self.out_dir = Path(out_dir.format(method=method, run=self.seed))
-        self.cache_dir = cache_dir
+        self.cache_dir = None if cache_dir is None else cache_dir.format(out_dir=self.out_dir)
         self.tensorboard = bool(tensorboard)
         self.adapter_params = self._count_adapter_parameters()
         self.trained_pairs: list[tuple[int, int]] = []  # (repetition, direction) trained by this object
