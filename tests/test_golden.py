@@ -88,13 +88,14 @@ def _same_cell(a: str, b: str) -> bool:
 
 
 def _compare(produced: Path, recorded: Path) -> list[str]:
+    """Cells of the recorded columns; columns added since the recording (event level) are allowed after them."""
     got, want = _rows(produced), _rows(recorded)
     if len(got) != len(want):
         return [f"{produced.name}: {len(got)} rows, recorded {len(want)}"]
     problems = []
     for i, (g, w) in enumerate(zip(got, want)):
-        if list(g) != list(w):
-            problems.append(f"{produced}: columns {list(g)} != recorded {list(w)}")
+        if list(g)[: len(w)] != list(w):
+            problems.append(f"{produced}: columns {list(g)} do not begin with the recorded {list(w)}")
             break
         problems += [f"{produced}, row {i + 1}, {k}: {g[k]!r} != recorded {w[k]!r}" for k in w
                      if not _same_cell(g[k], w[k])]

@@ -15,7 +15,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "gaft"
 LAYERS = [
     (1, ("gaft", "gaft.registry", "gaft.io", "gaft.records", "gaft.camera", "gaft.backbone")),
     (2, ("gaft.adapters", "gaft.priors", "gaft.heads")),
-    (3, ("gaft.data", "gaft.evaluation")),
+    (3, ("gaft.data", "gaft.evaluation", "gaft.deploy")),
     (4, ("gaft.modules",)),
     (5, ("gaft.pipelines",)),
     (6, ("gaft.cli", "gaft.commands", "gaft.__main__", "gaft.demo")),

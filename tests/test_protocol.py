@@ -172,7 +172,8 @@ def test_summary_shape(tmp_path):
         "scenarios": ["log", "protrusion"],
     }
     assert s["counts"] == {"positives": {"log": 12, "protrusion": 10}, "normals": 150, "variants": 88}
-    names = {"f2", "recall", "precision", "inner_cv_f2", "outer_train_f2", "predicted_positive_rate"}
+    names = {"f2", "recall", "precision", "inner_cv_f2", "outer_train_f2", "predicted_positive_rate",
+             "event_recall", "mean_lead_frames", "false_alarms_per_1k"}
     assert set(s["metrics"]) == names
     rows = _rows(tmp_path)
     rep_f2 = [np.mean([float(r["f2"]) for r in rows if r["repetition"] == str(k)]) for k in range(3)]

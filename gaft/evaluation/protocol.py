@@ -14,7 +14,8 @@ each pair on its own (a chunk of one split), with the same splits, threshold rul
 Output directory:
 
 - ``protocol.json``: the settings; a rerun with different settings is refused, naming the keys.
-- ``results.csv``: one row per (repetition, direction), rewritten atomically after every chunk. A
+- ``results.csv``: one row per (repetition, direction), rewritten atomically after every chunk, with the
+  event-level columns of the held-out test set (:func:`event_columns`). A
   rerun continues at the first unfinished repetition, so an interrupted evaluation ends with the
   same file as an uninterrupted one. Chunks are aligned to multiples of ``chunk`` and always train
   their full width, so floating-point results do not depend on where a run was interrupted. With
@@ -36,22 +37,25 @@ from typing import Any
 
 import numpy as np
 
+from gaft.errors import UserError
 from gaft.evaluation import schema
+from gaft.evaluation.events import evaluate_events, sequence_codes
 from gaft.evaluation.features import FeatureTable, load_features
 from gaft.evaluation.metrics import always_positive_fbeta, best_threshold, confusion, stratified_random_fbeta
-from gaft.evaluation.schema import RESULT_COLUMNS, RESULTS_FILE, SUMMARY_FILE
+from gaft.evaluation.schema import EVENT_COLUMNS, RESULT_COLUMNS, RESULTS_FILE, SUMMARY_FILE
 from gaft.evaluation.splits import LosoSplitter, Split
 from gaft.heads.probe import ProbeConfig, fit_probes, fit_probes_sequential
 from gaft.io import atomic_write
 from gaft.records import differences
 
 PROTOCOL_FILE = "protocol.json"
-SUMMARY_METRICS = ("f2", "recall", "precision", "inner_cv_f2", "outer_train_f2", "predicted_positive_rate")
+SUMMARY_METRICS = ("f2", "recall", "precision", "inner_cv_f2", "outer_train_f2", "predicted_positive_rate",
+                   "event_recall", "mean_lead_frames", "false_alarms_per_1k")
 BACKENDS = ("batched", "sequential")
 SUMMARY_PASSTHROUGH = ("group", "setting", "table")  # read by the report when present in the features' meta
 
 
-class ProtocolError(ValueError):
+class ProtocolError(UserError, ValueError):
     """The output directory holds an evaluation with other settings, or a setting is invalid."""
 
 
@@ -71,6 +75,26 @@ def _pad(arrays: list[np.ndarray], fill: float = 0.0) -> tuple[np.ndarray, np.nd
     valid = np.arange(width)[None, :] < np.array([len(a) for a in arrays])[:, None]
     out[valid] = np.concatenate(arrays)
     return out, valid
+
+
+def event_columns(above: np.ndarray, label: np.ndarray, sequence: np.ndarray | None) -> dict[str, Any]:
+    """Event-level columns of one test set (:data:`~gaft.evaluation.schema.EVENT_COLUMNS`).
+
+    ``above`` [n]: the test frame's score reaches the threshold; ``label`` [n]; ``sequence`` [n] (names or
+    :func:`~gaft.evaluation.events.sequence_codes`) of the test rows in feature-table order, which is the
+    frame order (the table has no timestamps). The alarm is the frame flag (1/1). Every column is NaN when
+    the table has no sequences.
+    """
+    if sequence is None:
+        return dict.fromkeys(EVENT_COLUMNS, math.nan)
+    report = evaluate_events(above, label, sequence, names=False)
+    return {
+        "events": report.events,
+        "event_recall": report.event_recall,
+        "mean_lead_frames": report.mean_lead_frames,
+        "false_alarms": report.false_alarms,
+        "false_alarms_per_1k": report.false_alarms_per_1k,
+    }
 
 
 def evaluate_chunk(
@@ -115,6 +139,7 @@ def evaluate_chunk(
     fit_pad, fit_valid = _pad(fit_s)
     outer_f = confusion(fit_pad, _pad(fit_y)[0], threshold, fit_valid).fbeta(beta)
     f, rec, prec, ppr = c.fbeta(beta), c.recall(), c.precision(), c.predicted_positive_rate()
+    codes = sequence_codes(table.sequence) if table.sequence is not None else None
 
     rows = []
     for i, sp in enumerate(splits):
@@ -136,6 +161,7 @@ def evaluate_chunk(
                 "outer_train_f2": float(outer_f[i]),
                 "predicted_positive_rate": float(ppr[i]),
                 "zero_recall": int(c.tp[i] == 0),
+                **event_columns(test[i] >= threshold[i], test_y[i], None if codes is None else codes[sp.test]),
             }
         )
     test_scores = {(sp.repetition, sp.direction): (test_y[i], test[i]) for i, sp in enumerate(splits)}
@@ -159,8 +185,16 @@ def _results_text(rows: list[dict[str, Any]]) -> str:
 
 
 def read_results(path: Path) -> list[dict[str, Any]]:
-    """Rows of an existing ``results.csv`` (typed), in file order; a malformed file is a :class:`ProtocolError`."""
+    """Rows of an existing ``results.csv`` (typed), in file order; a malformed file is a :class:`ProtocolError`.
+
+    A file without the event-level columns (written before them) is refused too: resuming it would mix
+    rows with and without them.
+    """
     try:
+        missing = schema.missing_columns(path)
+        if missing:
+            raise schema.ResultsFileError(f"{path}, line 1: missing column(s) {', '.join(missing)} (a results file "
+                                          "of an earlier gaft cannot be resumed)")
         return schema.read_results(path)
     except schema.ResultsFileError as err:
         raise ProtocolError(f"{err}; delete the file to start over") from err
@@ -193,13 +227,17 @@ def summarise(
     reps = sorted({r["repetition"] for r in rows})
     index = {rep: i for i, rep in enumerate(reps)}
     rep_of = np.array([index[r["repetition"]] for r in rows], dtype=np.int64)
-    per_rep = np.bincount(rep_of, minlength=len(reps)).astype(np.float64) if rows else np.zeros(0)
 
     def repetition_scores(name: str) -> np.ndarray:
+        # mean over the directions where the value is defined (event columns can be NaN); NaN where none is
         values = np.array([r[name] for r in rows], dtype=np.float64)
-        return np.bincount(rep_of, weights=values, minlength=len(reps)) / np.maximum(per_rep, 1)
+        known = ~np.isnan(values)
+        count = np.bincount(rep_of, weights=known, minlength=len(reps))
+        total = np.bincount(rep_of, weights=np.where(known, values, 0.0), minlength=len(reps))
+        return np.where(count > 0, total / np.maximum(count, 1), np.nan)
 
     def mean_sd(values: np.ndarray) -> dict[str, float | None]:
+        values = values[~np.isnan(values)]
         if len(values) == 0:
             return {"mean": None, "sd": None}
         sd = float(np.std(values, ddof=1)) if len(values) > 1 else None
@@ -407,6 +445,18 @@ def run_protocol(
         f"{k} directions",
         "references use the mean test prevalence over the evaluated directions",
     ]
+    if table.sequence is None:
+        notes.append("event-level columns (events, event_recall, mean_lead_frames, false_alarms, "
+                     "false_alarms_per_1k) are empty: the features have no 'sequence' key")
+    else:
+        split_note = (" (normal_split_by=frame: a normal sequence is represented by its test frames, whose "
+                      "neighbours in that order may lie apart in time)") if cfg.normal_split_by == "frame" else ""
+        notes.append(
+            "event level (1/1 alarm at the probe's threshold, frames in feature-table order): event recall is the "
+            "share of the held-out scenario's sequences with a test frame at or above the threshold, lead the "
+            "frames from the first such frame to the sequence's last; false alarms are alarm onsets on the test "
+            f"normals grouped by sequence, per 1,000 test normal frames{split_note}"
+        )
     if cfg.backend != "batched":
         notes.append(f"probes trained by the {cfg.backend} backend")
     notes += [str(n) for n in table_meta.get("notes", []) if isinstance(table_meta.get("notes"), list)]

@@ -4,7 +4,7 @@
 computes the statistics of :mod:`gaft.evaluation.stats`, sets the paper's figures beside ours where the
 method names match (:mod:`~gaft.evaluation.report.tables`), draws Figure 2
 (:mod:`~gaft.evaluation.report.figure`) and writes ``table1.{md,csv}``, ``table2.{md,csv}``,
-``table3.{md,csv}``, ``paired.{md,csv}``, ``figure2.png``, ``report.md``
+``table3.{md,csv}``, ``paired.{md,csv}``, ``events.{md,csv}`` (event level), ``figure2.png``, ``report.md``
 (:mod:`~gaft.evaluation.report.text`) and ``report.json`` to the output directory, each atomically.
 """
 
@@ -18,10 +18,13 @@ from typing import Any
 from gaft.evaluation.report.cells import csv_text, jsonable
 from gaft.evaluation.report.figure import figure2
 from gaft.evaluation.report.tables import (
+    EVENT_TABLE_COLUMNS,
     PAIRED_COLUMNS,
     TABLE1_COLUMNS,
     TABLE2_COLUMNS,
     TABLE3_COLUMNS,
+    event_table,
+    event_table_markdown,
     paired_markdown,
     paired_table,
     table1,
@@ -56,7 +59,7 @@ def build_report(
         progress: show a progress bar over the bootstrap comparisons.
 
     Returns:
-        JSON-ready dict with keys table1, table2, table3, paired (lists of row dicts), notes, files
+        JSON-ready dict with keys table1, table2, table3, paired, events (lists of row dicts), notes, files
         (name → path), reference, draws, seed; also written as report.json.
     """
     if isinstance(run_dirs, str | Path):
@@ -74,6 +77,7 @@ def build_report(
     rows1 = table1(evaluations, labels, refs, report_notes)
     rows2 = table2(evaluations, labels, refs)
     rows3 = table3(evaluations, refs)
+    rows_events = event_table(evaluations, [*labels, *(lab for lab in evaluations.entries() if lab not in labels)])
 
     if reference in evaluations.labels():
         others = [lab for lab in labels if lab != reference]
@@ -96,6 +100,7 @@ def build_report(
         "table2": table2_markdown(rows2),
         "table3": table3_markdown(rows3),
         "paired": paired_markdown(paired, reference),
+        "events": event_table_markdown(rows_events),
     }
     png = figure2(evaluations, labels, paired, refs, reference, seed)
     files: dict[str, Path] = {}
@@ -104,6 +109,7 @@ def build_report(
         ("table2", TABLE2_COLUMNS, rows2),
         ("table3", TABLE3_COLUMNS, rows3),
         ("paired", PAIRED_COLUMNS, paired),
+        ("events", EVENT_TABLE_COLUMNS, rows_events),
     ):
         files[f"{name}.md"] = out / f"{name}.md"
         atomic_write(files[f"{name}.md"], markdown[name])
@@ -126,6 +132,7 @@ def build_report(
         "table2": rows2,
         "table3": rows3,
         "paired": paired,
+        "events": rows_events,
         "notes": summary_notes + report_notes,
         "run_dirs": [str(i.path) for i in evaluations.runs],
         "files": {k: str(v) for k, v in files.items()},

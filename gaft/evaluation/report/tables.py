@@ -1,4 +1,4 @@
-"""Rows of the paper's Tables 1-3 and of paired ΔF2, and their Markdown (docs/method.md §11).
+"""Rows of the paper's Tables 1-3, of paired ΔF2 and of the event-level table, and their Markdown (docs/method.md §11).
 
 Every table is a list of row dicts (the CSV's columns, :data:`TABLE1_COLUMNS` and so on) with the paper's
 figures beside ours where the method names match; ``*_markdown`` renders the rows for report.md.
@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from typing import Any
+
+import numpy as np
 
 from gaft.evaluation import paper
 from gaft.evaluation.evaluations import Evaluations, RunInfo
@@ -64,6 +66,10 @@ TABLE2_COLUMNS = (
 TABLE3_COLUMNS = (
     "kind", "group", "factor", "setting", "method", "label", "f2_mean", "f2_sd", "sd_over", "n_runs",
     "n_repetitions", "paper_f2", "paper_f2_sd",
+)  # fmt: skip
+EVENT_TABLE_COLUMNS = (
+    "kind", "method", "name", "event_recall_mean", "event_recall_sd", "mean_lead_frames_mean", "mean_lead_frames_sd",
+    "false_alarms_per_1k_mean", "false_alarms_per_1k_sd", "sd_over", "n_runs", "n_repetitions", "events_per_direction",
 )  # fmt: skip
 PAIRED_COLUMNS = (
     "a", "b", "name_b", "delta_f2", "low", "high", "level", "n_runs", "n_pairs", "draws", "seed",
@@ -307,6 +313,52 @@ def table3_markdown(rows: Sequence[dict]) -> str:
             r["factor"], str(r["setting"]), paper.display_name(r["method"]), pm(r["f2_mean"], r["f2_sd"]),
             r["sd_over"], f"{r['n_runs']} × {r['n_repetitions']}", pm(r.get("paper_f2"), r.get("paper_f2_sd")),
         ))  # fmt: skip
+    return markdown_table(header, body)
+
+
+def event_table(evaluations: Evaluations, labels: Sequence[str]) -> list[dict]:
+    """Rows of the event-level table: event recall, lead and false alarms per 1,000 frames (mean ± SD of run means).
+
+    An entry whose run directories hold no event-level values (features without sequences, or results
+    written before the event columns) gets empty cells; ``events_per_direction`` is the mean number of
+    held-out failure sequences per evaluation.
+    """
+    metrics = ("event_recall", "mean_lead_frames", "false_alarms_per_1k")
+    stats = _stats_by_metric(evaluations, metrics)
+    rows: list[dict[str, Any]] = []
+    for label in labels:
+        s = {m: stats[m].row(label) for m in metrics}
+        events = evaluations.metrics["events"][evaluations.label == label]
+        known = events[~np.isnan(events)]
+        rows.append(
+            {
+                "kind": "method",
+                "method": label,
+                "name": paper.display_name(label),
+                **{f"{m}_{k}": s[m][k] for m in metrics for k in ("mean", "sd")},
+                "sd_over": s["event_recall"]["sd_over"],
+                "n_runs": s["event_recall"]["n_runs"],
+                "n_repetitions": s["event_recall"]["n_repetitions"],
+                "events_per_direction": float(np.mean(known)) if known.size else None,
+            }
+        )
+    return rows
+
+
+def event_table_markdown(rows: Sequence[dict]) -> str:
+    header = ("Method", "Event recall", "Lead (frames)", "False alarms / 1k frames", "Events per direction",
+              "Runs × reps")  # fmt: skip
+    body = [
+        (
+            r["name"],
+            pm(r.get("event_recall_mean"), r.get("event_recall_sd"), 3),
+            pm(r.get("mean_lead_frames_mean"), r.get("mean_lead_frames_sd"), 1),
+            pm(r.get("false_alarms_per_1k_mean"), r.get("false_alarms_per_1k_sd"), 2),
+            num(r.get("events_per_direction"), 1),
+            f"{r['n_runs']} × {r['n_repetitions']}",
+        )
+        for r in rows
+    ]
     return markdown_table(header, body)
 
 

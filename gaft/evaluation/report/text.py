@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
+
 from gaft.evaluation import paper
 from gaft.evaluation.evaluations import NO_RUN, Evaluations
 from gaft.evaluation.report.cells import markdown_table
@@ -101,6 +103,22 @@ def report_markdown(
     ]
     lines += ["## Table 3: pooling control and ablations", "", tables["table3"], ""]
     lines += ["## Paired ΔF2", "", tables["paired"], ""]
+    if "events" in tables:
+        lines += ["## Event level: held-out failure sequences and false alarms", "", tables["events"]]
+        has_events = any(
+            np.isfinite(evaluations.metrics[name]).any() for name in ("event_recall", "false_alarms_per_1k")
+            if name in evaluations.metrics
+        )
+        lines += [
+            "On each held-out test set, a failure sequence of the held-out scenario is detected when one of its "
+            "frames reaches the probe's threshold (1/1 alarm); lead is the frames from the first such frame to the "
+            "sequence's last pre-intervention frame; a false alarm is an alarm onset on the test normals, grouped "
+            "by sequence in frame order, per 1,000 test normal frames (definitions: "
+            "`gaft.evaluation.events`). Mean ± SD as in Table 1."
+            + ("" if has_events else " No run directory holds event-level values: their features had no "
+               "`sequence`, or their results.csv predates the event columns."),
+            "",
+        ]
     lines += ["## Figure 2", "", "![Figure 2: repeated-LOSO F2 and paired ΔF2](figure2.png)", ""]
     lines.append(
         "Left: a faint point is one repetition (mean over directions); a coloured circle and bar, one run's mean ± "

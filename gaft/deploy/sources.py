@@ -1,0 +1,316 @@
+"""Where ``gaft detect`` reads frames: an image folder, a video file, a gaft manifest or a camera.
+
+:func:`open_source` picks the reader from the input: an integer is a camera index; a folder with a
+``manifest.csv`` or a ``.csv`` file is a gaft manifest; any other folder is an image folder; any other file
+is a video. Every reader yields :class:`Frame` records in input order; a frame that cannot be read is still
+yielded, with ``rgb=None`` and the reason in ``error``, so the caller counts and skips it and the run goes on.
+
+- **Image folder**: the image files directly in the folder (``.png .jpg .jpeg .bmp .tif .tiff .webp``),
+  in natural order (``f2.png`` before ``f10.png``); no timestamps.
+- **Video** (OpenCV ``VideoCapture``): frames in order; ``timestamp`` from ``CAP_PROP_POS_MSEC`` (seconds
+  from the start), or frame index / fps where the container gives no positions. A failed read before the
+  frame count the container announces is reported as an unreadable frame; reading stops after
+  :data:`MAX_CONSECUTIVE_FAILURES` failures in a row (a truncated file).
+- **Manifest** (gaft's ``manifest.csv``, docs/method.md §2): a hazard set (``path,label,scenario
+  [,sequence][,frame_id][,timestamp]``) or an RGB-D traversal set (``rgb,depth[,sequence][,timestamp]``),
+  paths relative to the manifest's folder. ``sequence``, ``timestamp`` (seconds), ``label`` and
+  ``frame_id`` are read where present; rows in file order. A missing or unreadable image is an unreadable
+  frame, not an error.
+- **Camera** (``VideoCapture(index)``): frames until ``max_frames`` or Ctrl-C; ``timestamp`` is the wall
+  clock (seconds since the epoch) when the frame arrived.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import re
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+MANIFEST_NAME = "manifest.csv"
+MAX_CONSECUTIVE_FAILURES = 16
+SOURCE_KINDS = ("folder", "video", "manifest", "camera")
+
+
+class SourceError(ValueError):
+    """The input cannot be opened as any source (the message names it and what was expected)."""
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One frame of the input, readable or not."""
+
+    index: int  # position in the input, 0-based (unreadable frames count)
+    name: str  # file path (relative to the folder or manifest), or "frame N" for a video or camera
+    rgb: np.ndarray | None  # uint8 [H, W, 3], None when unreadable
+    timestamp: float | None = None  # seconds, when the source knows it
+    sequence: str = ""  # manifest sequence
+    label: int | None = None  # manifest label (hazard sets)
+    scenario: str = ""
+    error: str | None = None  # why the frame could not be read
+
+
+def natural_key(name: str) -> list:
+    """Sort key that orders digit runs by value: ``f2.png`` < ``f10.png``."""
+    return [int(part) if part.isdigit() else part.lower() for part in re.split(r"(\d+)", name)]
+
+
+def _read_image(path: Path) -> tuple[np.ndarray | None, str | None]:
+    if not path.is_file():
+        return None, f"file not found: {path}"
+    try:
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    except cv2.error as err:  # a few codecs raise instead of returning None
+        return None, f"cannot decode {path}: {err}"
+    if bgr is None:
+        return None, f"cannot decode {path} as an image"
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), None
+
+
+class FrameSource:
+    """Base of the readers: ``kind``, ``describe()``, ``total`` (frames, when known) and iteration.
+
+    A reader of files also has ``readers()``: one callable per frame that reads it, so that frames can be
+    decoded in parallel (OpenCV decodes without the GIL) and handed on in input order.
+    """
+
+    kind = "source"
+    total: int | None = None
+    fps: float | None = None  # frames per second, when the source knows it (videos, cameras)
+    has_labels = False  # manifests of hazard sets
+    has_sequences = False
+
+    def __iter__(self) -> Iterator[Frame]:
+        raise NotImplementedError
+
+    def describe(self) -> str:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Release the device or file (idempotent)."""
+
+
+class ImageFolder(FrameSource):
+    kind = "folder"
+
+    def __init__(self, folder: str | Path) -> None:
+        self.folder = Path(folder)
+        files = [p for p in self.folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES]
+        if not files:
+            raise SourceError(f"{self.folder}: no image files ({', '.join(IMAGE_SUFFIXES)}) in the folder")
+        self.files = sorted(files, key=lambda p: natural_key(p.name))
+        self.total = len(self.files)
+
+    def describe(self) -> str:
+        return f"image folder {self.folder} ({self.total} images)"
+
+    def readers(self) -> Iterator[Callable[[], Frame]]:
+        for i, path in enumerate(self.files):
+            yield partial(self._frame, i, path)
+
+    @staticmethod
+    def _frame(i: int, path: Path) -> Frame:
+        rgb, error = _read_image(path)
+        return Frame(index=i, name=path.name, rgb=rgb, error=error)
+
+    def __iter__(self) -> Iterator[Frame]:
+        return (read() for read in self.readers())
+
+
+class _Capture(FrameSource):
+    """Frames of an OpenCV ``VideoCapture``."""
+
+    def __init__(self, capture: cv2.VideoCapture, what: str) -> None:
+        if not capture.isOpened():
+            raise SourceError(f"{what}: OpenCV cannot open it")
+        self.capture = capture
+        fps = capture.get(cv2.CAP_PROP_FPS)
+        self.fps = float(fps) if fps and math.isfinite(fps) and fps > 0 else None
+
+    def close(self) -> None:
+        if self.capture is not None:
+            self.capture.release()
+            self.capture = None
+
+
+class VideoFile(_Capture):
+    kind = "video"
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        super().__init__(cv2.VideoCapture(str(self.path)), f"video {self.path}")
+        count = int(self.capture.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
+        self.total = count if count > 0 else None
+
+    def describe(self) -> str:
+        rate = f", {self.fps:g} fps" if self.fps else ""
+        count = f"{self.total} frames" if self.total else "frame count unknown"
+        return f"video {self.path} ({count}{rate})"
+
+    def __iter__(self) -> Iterator[Frame]:
+        i, failures = 0, 0
+        while self.capture is not None:
+            ok, bgr = self.capture.read()
+            if not ok or bgr is None:
+                failures += 1
+                # past the announced end, or too many failures in a row: the stream is over
+                if self.total is None or i >= self.total or failures >= MAX_CONSECUTIVE_FAILURES:
+                    break
+                yield Frame(index=i, name=f"frame {i}", rgb=None, error=f"cannot decode frame {i} of {self.path}")
+                i += 1
+                continue
+            failures = 0
+            msec = self.capture.get(cv2.CAP_PROP_POS_MSEC)
+            if msec is not None and math.isfinite(msec) and (msec > 0 or i == 0):
+                stamp = float(msec) / 1000.0
+            else:
+                stamp = i / self.fps if self.fps else None
+            yield Frame(index=i, name=f"frame {i}", rgb=cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), timestamp=stamp)
+            i += 1
+        self.close()
+
+
+class Camera(_Capture):
+    kind = "camera"
+
+    def __init__(self, index: int, max_frames: int | None = None) -> None:
+        self.index = int(index)
+        super().__init__(cv2.VideoCapture(self.index), f"camera {self.index}")
+        self.total = max_frames
+
+    def describe(self) -> str:
+        return f"camera {self.index}" + (f" ({self.total} frames)" if self.total else " (until Ctrl-C)")
+
+    def __iter__(self) -> Iterator[Frame]:
+        i, failures = 0, 0
+        while self.capture is not None and (self.total is None or i < self.total):
+            ok, bgr = self.capture.read()
+            stamp = time.time()
+            if not ok or bgr is None:
+                failures += 1
+                if failures >= MAX_CONSECUTIVE_FAILURES:
+                    break
+                yield Frame(index=i, name=f"frame {i}", rgb=None, timestamp=stamp,
+                            error=f"camera {self.index} delivered no frame")
+                i += 1
+                continue
+            failures = 0
+            yield Frame(index=i, name=f"frame {i}", rgb=cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), timestamp=stamp)
+            i += 1
+        self.close()
+
+
+@dataclass(frozen=True)
+class ManifestEntry:
+    path: str
+    line: int
+    sequence: str = ""
+    timestamp: float | None = None
+    label: int | None = None
+    scenario: str = ""
+    frame_id: str = ""
+
+
+class Manifest(FrameSource):
+    """A gaft manifest (hazard or traversal set); see the module docstring."""
+
+    kind = "manifest"
+
+    def __init__(self, path: str | Path) -> None:
+        path = Path(path)
+        self.file = path / MANIFEST_NAME if path.is_dir() else path
+        self.root = self.file.parent
+        self.entries = self._read(self.file)
+        self.total = len(self.entries)
+        self.has_labels = all(e.label is not None for e in self.entries)
+        self.has_sequences = any(e.sequence for e in self.entries)
+        self.has_timestamps = any(e.timestamp is not None for e in self.entries)
+
+    @staticmethod
+    def _read(file: Path) -> list[ManifestEntry]:
+        if not file.is_file():
+            raise SourceError(f"{file}: manifest not found")
+        with file.open(newline="", encoding="utf-8-sig") as handle:
+            reader = csv.reader(handle)
+            header = [h.strip() for h in next(reader, None) or []]
+            records = list(reader)
+        column = "path" if "path" in header else "rgb" if "rgb" in header else None
+        if column is None:
+            raise SourceError(f"{file}:1: a gaft manifest names its images in a 'path' (hazard set) or 'rgb' "
+                              f"(traversal set) column; header is {','.join(header) or 'empty'}")
+        col = {name: header.index(name) for name in (column, "sequence", "timestamp", "label", "scenario",
+                                                     "frame_id") if name in header}
+        problems, entries = [], []
+        for offset, fields in enumerate(records):
+            line = offset + 2
+            if not fields or all(not f.strip() for f in fields):
+                continue
+            if len(fields) != len(header):
+                problems.append(f"{file}:{line}: expected {len(header)} fields, got {len(fields)}")
+                continue
+            get = {name: fields[i].strip() for name, i in col.items()}
+            stamp = None
+            if get.get("timestamp"):
+                try:
+                    stamp = float(get["timestamp"])
+                except ValueError:
+                    problems.append(f"{file}:{line}: timestamp must be a number of seconds, got {get['timestamp']!r}")
+            label = None
+            if "label" in get:
+                if get["label"] not in ("0", "1"):
+                    problems.append(f"{file}:{line}: label must be 0 or 1, got {get['label']!r}")
+                else:
+                    label = int(get["label"])
+            entries.append(ManifestEntry(path=get[column], line=line, sequence=get.get("sequence", ""),
+                                         timestamp=stamp, label=label, scenario=get.get("scenario", ""),
+                                         frame_id=get.get("frame_id") or get[column]))
+        if problems:
+            listing = "\n".join(f"  {p}" for p in problems)
+            raise SourceError(f"{len(problems)} problem(s) in {file}:\n{listing}")
+        if not entries:
+            raise SourceError(f"{file}: no rows")
+        return entries
+
+    def describe(self) -> str:
+        kind = "hazard set" if self.has_labels else "manifest"
+        return f"{kind} {self.file} ({self.total} frames)"
+
+    def readers(self) -> Iterator[Callable[[], Frame]]:
+        for i, e in enumerate(self.entries):
+            yield partial(self._frame, i, e)
+
+    def _frame(self, i: int, e: ManifestEntry) -> Frame:
+        rgb, error = _read_image(self.root / e.path)
+        if error is not None:
+            error = f"{self.file}:{e.line}: {error}"
+        return Frame(index=i, name=e.frame_id, rgb=rgb, timestamp=e.timestamp, sequence=e.sequence,
+                     label=e.label, scenario=e.scenario, error=error)
+
+    def __iter__(self) -> Iterator[Frame]:
+        return (read() for read in self.readers())
+
+
+def open_source(spec: str | int | Path, max_frames: int | None = None) -> FrameSource:
+    """The reader for ``spec`` (see the module docstring for how the kind is chosen)."""
+    text = str(spec).strip()
+    if isinstance(spec, int) or re.fullmatch(r"\d+", text):
+        return Camera(int(text), max_frames=max_frames)
+    path = Path(text)
+    if not path.exists():
+        raise SourceError(f"{path}: no such file or folder (expected an image folder, a video file, a "
+                          "manifest.csv or a camera index)")
+    if path.is_dir():
+        return Manifest(path) if (path / MANIFEST_NAME).is_file() else ImageFolder(path)
+    if path.suffix.lower() == ".csv":
+        return Manifest(path)
+    if path.suffix.lower() in IMAGE_SUFFIXES:
+        raise SourceError(f"{path}: a single image; pass the folder that holds it")
+    return VideoFile(path)
