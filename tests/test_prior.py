@@ -79,12 +79,64 @@ def test_projection_lands_on_the_same_pixel_after_preprocess():
         blob = np.exp(-((xx - ui) ** 2 + (yy - vi) ** 2) / (2 * 2.0**2))  # centred on the projection
         rgb = np.repeat((blob * 255).round().astype(np.uint8)[..., None], 3, axis=2)
         pre = preprocess(rgb, None, VGA)
-        k = pre.camera
+        k = pre.rgb_camera  # the area-resized RGB image's own camera (pixel-centre convention)
         expected = (k.fx * p[0] / p[2] + k.cx, k.fy * p[1] / p[2] + k.cy)
         w = pre.rgb[..., 0].astype(np.float64)
         oy, ox = np.mgrid[0:224, 0:224]
         centroid = ((w * ox).sum() / w.sum(), (w * oy).sum() / w.sum())
         assert abs(centroid[0] - expected[0]) < 0.5 and abs(centroid[1] - expected[1]) < 0.5
+
+
+def test_depth_camera_is_the_camera_of_the_pixels_nearest_neighbour_copied():
+    """448 → 224 copies source pixel 2i + 1; the depth camera must look along that pixel's ray, not 2i + 0.5's."""
+    from gaft.camera import crop_box
+    from gaft.priors.geometry import signed_height
+
+    box = crop_box(480, 640)
+    np.testing.assert_array_equal(box.nearest_sources(), 2 * np.arange(224) + 1)
+    assert box.nearest_offset() == 1.0
+    scene = Scene(camera_height=0.4, pitch_deg=20.0, boxes=[])
+    r = render(scene, VGA, 480, 640)
+    pre = preprocess(depth=r.depth.astype(np.float32), camera=VGA)
+    sources = box.nearest_sources()
+    np.testing.assert_array_equal(pre.depth, r.depth[np.ix_(box.y0 + sources, box.x0 + sources)].astype(np.float32))
+    plane = plane_from_pose(0.4, 20.0)
+    near = (pre.depth > 0) & (pre.depth < D_MAX)
+    assert near.sum() > 0.5 * 224 * 224 and pre.depth[near].max() > 4.5
+    # flat ground is at height 0 to float32 rounding (with the RGB camera: up to 4 mm at this focal length)
+    assert np.abs(signed_height(pre.depth, pre.camera, plane)[near]).max() < 1e-5
+    assert np.abs(signed_height(pre.depth, pre.rgb_camera, plane)[near]).max() > 2e-3
+    # the RGB camera keeps the pixel-centre convention: a quarter output pixel from the depth grid at 448 → 224
+    assert pre.rgb_camera.cx - pre.camera.cx == pytest.approx(0.25) and pre.rgb_camera.fx == pre.camera.fx
+    assert pre.rgb_camera.cx == pytest.approx(0.5 * (VGA.cx - box.x0 + 0.5) - 0.5)
+
+
+@pytest.mark.parametrize(("side", "size"), [(448, 224), (224, 224), (672, 224), (240, 224), (120, 224), (448, 42)])
+def test_nearest_sources_and_their_camera(side, size):
+    """Nearest-neighbour source pixels match OpenCV's INTER_NEAREST_EXACT; the depth camera's rays are theirs."""
+    import cv2
+
+    from gaft.camera import Camera, CropBox
+
+    box = CropBox(0, 0, side, size)
+    sources = box.nearest_sources()
+    i = np.arange(size)
+    assert (np.abs(sources + 0.5 - (i + 0.5) * side / size) <= 0.5).all()  # the nearest centre
+    image = np.random.default_rng(0).random((side, side)).astype(np.float32)
+    if (side, size) != (448, 42):  # OpenCV's fixed-point scale rounds some of these ratios differently
+        np.testing.assert_array_equal(image[np.ix_(sources, sources)],
+                                      cv2.resize(image, (size, size), interpolation=cv2.INTER_NEAREST_EXACT))
+    camera = Camera(fx=300.0, fy=300.0, cx=side / 2 - 0.3, cy=side / 2 + 0.2, width=side, height=side)
+    depth_camera = camera.crop_resize(box, "nearest")
+    # column i of the depth map looks where source column sources[i] does, within half a source pixel (exact for
+    # integer ratios); the RGB camera is off by (side / size - 1) / 2 source pixels for even ratios
+    ray = (i - depth_camera.cx) / depth_camera.fx
+    source_ray = (sources - camera.cx) / camera.fx
+    error = np.abs(ray - source_ray) * camera.fx  # in source pixels
+    assert error.max() <= (1e-9 if side % size == 0 else 0.5)
+    if side % size == 0:
+        k = side // size
+        assert box.nearest_offset() == k // 2
 
 
 def test_variants_follow_their_definitions():

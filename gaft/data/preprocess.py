@@ -2,7 +2,10 @@
 
 Bottom-centre square crop of side c = min(crop, H, W) at x0 = (W - c) / 2, y0 = H - c, resized to
 ``size``: RGB with area interpolation, depth with nearest neighbour so that invalid zeros are never
-averaged into valid depth. The camera follows the crop and resize (:meth:`gaft.camera.Camera.crop_resize`).
+averaged into valid depth. The camera follows the crop and resize (:meth:`gaft.camera.Camera.crop_resize`):
+``camera`` is the one of the depth map's pixels (the source pixels the nearest-neighbour resize copied,
+what back-projection needs), ``rgb_camera`` the pixel-centre one of the area-resized RGB image; they differ
+by a quarter output pixel at 448 → 224 (docs/method.md §14 D3.3).
 """
 
 from __future__ import annotations
@@ -22,8 +25,9 @@ IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
 class Preprocessed:
     rgb: np.ndarray | None  # [size, size, 3] uint8
     depth: np.ndarray | None  # [size, size] float32 metres, 0 where invalid
-    camera: Camera | None  # of the [size, size] images
+    camera: Camera | None  # of the [size, size] depth map: the source pixels nearest neighbour copied
     box: CropBox
+    rgb_camera: Camera | None = None  # of the [size, size] RGB image (area resize, pixel-centre convention)
 
 
 def preprocess(
@@ -53,14 +57,13 @@ def preprocess(
         patch = np.ascontiguousarray(rgb[window])
         out_rgb = patch if box.side == size else cv2.resize(patch, (size, size), interpolation=cv2.INTER_AREA)
     if depth is not None:
-        patch = np.ascontiguousarray(depth[window], dtype=np.float32)
-        # NEAREST_EXACT samples the source pixel whose centre is nearest the output pixel's centre.
-        out_depth = (
-            patch if box.side == size
-            else cv2.resize(patch, (size, size), interpolation=cv2.INTER_NEAREST_EXACT)
-        )
-    out_camera = camera.crop_resize(box) if camera is not None else None
-    return Preprocessed(rgb=out_rgb, depth=out_depth, camera=out_camera, box=box)
+        # the source pixel whose centre is nearest each output pixel's centre; the depth camera is built
+        # from the same indices, so every value keeps the ray it was measured on
+        sources = box.nearest_sources()
+        out_depth = np.ascontiguousarray(depth[np.ix_(box.y0 + sources, box.x0 + sources)], dtype=np.float32)
+    out_camera = camera.crop_resize(box, "nearest") if camera is not None else None
+    rgb_camera = camera.crop_resize(box, "area") if camera is not None else None
+    return Preprocessed(rgb=out_rgb, depth=out_depth, camera=out_camera, box=box, rgb_camera=rgb_camera)
 
 
 def normalize_rgb(rgb: np.ndarray) -> np.ndarray:

@@ -44,9 +44,15 @@ class PriorLockedError(RuntimeError):
     """Another process holds the prior folder's lock; the message names the lock file and its pid."""
 
 
+# The depth map's camera is the one of the pixels nearest neighbour copied (docs/method.md §14 D3.3); folders
+# made before, when depth was back-projected with the RGB image's camera, lack the key and are refused.
+DEPTH_CAMERA = "nearest"
+
+
 def cache_record(params: dict, size: int = 224, crop: int = 448) -> dict:
     """What identifies a cache: prior parameters and the preprocessing that fed them."""
-    return {"format": CACHE_FORMAT, "prior": dict(params), "preprocess": {"size": int(size), "crop": int(crop)}}
+    return {"format": CACHE_FORMAT, "prior": dict(params),
+            "preprocess": {"size": int(size), "crop": int(crop), "depth_camera": DEPTH_CAMERA}}
 
 
 def parameters(record: dict) -> dict:
