@@ -54,7 +54,7 @@ CSV_NAME = "detections.csv"
 SUMMARY_NAME = "summary.json"
 EVENTS_NAME = "events.json"
 CSV_COLUMNS = ("frame", "name", "sequence", "timestamp", "probability", "above", "alarm")
-DECODE_WORKERS = 4  # threads decoding image files (at most the CPU count)
+DECODE_WORKERS = 4  # most threads decoding image files
 READ_AHEAD = 32  # frames decoded ahead of the detector
 LISTED_UNREADABLE = 1000  # summary.json lists this many unreadable frames (all are counted)
 WARNED_UNREADABLE = 20  # and the log names this many
@@ -75,7 +75,7 @@ class DetectConfig:
         max_frames: stop after this many input frames (a camera runs until Ctrl-C without it).
         evaluate: event-level evaluation (a hazard manifest with labels and sequences).
         progress: show a progress bar.
-        decode_workers: threads decoding image files (0: up to :data:`DECODE_WORKERS`, at most the CPU count).
+        decode_workers: threads decoding image files (0: half the CPU cores, 1 to :data:`DECODE_WORKERS`).
     """
 
     alarm: str = "1/1"
@@ -272,7 +272,8 @@ def detect(
                                                              "timestamp", "label")}
     stopped_by = "end of input"
     stop = threading.Event()
-    workers = cfg.decode_workers or min(DECODE_WORKERS, os.cpu_count() or 1)
+    # half the cores at most: the detector's own threads need the rest (oversubscribed OpenMP threads stall)
+    workers = cfg.decode_workers or min(DECODE_WORKERS, max(1, (os.cpu_count() or 1) // 2))
     start = time.perf_counter()
 
     def refuse(frame: Frame, reason: str) -> None:
