@@ -20,7 +20,8 @@ from gaft.evaluation.events import (
     time_order,
 )
 from gaft.evaluation.features import FeatureTable, synthetic_feature_table
-from gaft.evaluation.protocol import ProtocolConfig, ProtocolError, evaluate_chunk, run_protocol
+from gaft.evaluation.chunk import evaluate_chunk
+from gaft.evaluation.protocol import ProtocolConfig, ProtocolError, run_protocol
 from gaft.evaluation.schema import EVENT_COLUMNS, RESULT_COLUMNS, read_results
 from gaft.evaluation.splits import LosoSplitter
 from gaft.heads.probe import ProbeConfig

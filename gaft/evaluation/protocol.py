@@ -4,7 +4,8 @@ For every repetition and direction (:mod:`gaft.evaluation.splits`): train one pr
 and score that fold's held-out originals; choose the F_β-optimal threshold on the pooled out-of-fold
 scores; refit the probe on the whole outer training set; apply it with that threshold to the test set.
 All probes of a chunk of repetitions (inner and outer, every direction) are trained by one call of
-:func:`gaft.heads.probe.fit_probes`.
+:func:`gaft.heads.probe.fit_probes` (:mod:`gaft.evaluation.chunk`); progress and TensorBoard logs are
+:mod:`gaft.evaluation.protocol_log`'s.
 
 A method whose backbone is trained inside the protocol (the supervised baselines of docs/method.md §10) has one
 feature table per (repetition, direction): ``run_protocol(frames, out, config, meta, features_for=fn)`` asks
@@ -15,7 +16,7 @@ Output directory:
 
 - ``protocol.json``: the settings; a rerun with different settings is refused, naming the keys.
 - ``results.csv``: one row per (repetition, direction), rewritten atomically after every chunk, with the
-  event-level columns of the held-out test set (:func:`event_columns`). A
+  event-level columns of the held-out test set (:func:`gaft.evaluation.chunk.event_columns`). A
   rerun continues at the first unfinished repetition, so an interrupted evaluation ends with the
   same file as an uninterrupted one. Chunks are aligned to multiples of ``chunk`` and always train
   their full width, so floating-point results do not depend on where a run was interrupted. With
@@ -26,8 +27,6 @@ Output directory:
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import math
 from collections.abc import Callable, Mapping
@@ -39,12 +38,13 @@ import numpy as np
 
 from gaft.errors import UserError
 from gaft.evaluation import schema
-from gaft.evaluation.events import evaluate_events, sequence_codes
+from gaft.evaluation.chunk import ChunkOutput, evaluate_chunk
 from gaft.evaluation.features import FeatureTable, load_features
-from gaft.evaluation.metrics import always_positive_fbeta, best_threshold, confusion, stratified_random_fbeta
-from gaft.evaluation.schema import EVENT_COLUMNS, RESULT_COLUMNS, RESULTS_FILE, SUMMARY_FILE
-from gaft.evaluation.splits import LosoSplitter, Split
-from gaft.heads.probe import ProbeConfig, fit_probes, fit_probes_sequential
+from gaft.evaluation.metrics import always_positive_fbeta, stratified_random_fbeta
+from gaft.evaluation.protocol_log import log_chunk, log_hparams, progress_bar, tensorboard_writer
+from gaft.evaluation.schema import RESULT_COLUMNS, RESULTS_FILE, SUMMARY_FILE
+from gaft.evaluation.splits import LosoSplitter
+from gaft.heads.probe import ProbeConfig
 from gaft.io import atomic_write
 from gaft.records import differences
 
@@ -59,129 +59,7 @@ class ProtocolError(UserError, ValueError):
     """The output directory holds an evaluation with other settings, or a setting is invalid."""
 
 
-# one chunk of repetitions -----------------------------------------------------------------------
-
-
-@dataclass
-class ChunkOutput:
-    rows: list[dict[str, Any]]  # one per (repetition, direction), in order
-    test_scores: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]  # (rep, dir) → (labels, scores)
-
-
-def _pad(arrays: list[np.ndarray], fill: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """Stack 1-D arrays of different lengths → ([S, n_max] padded, [S, n_max] valid)."""
-    width = max(len(a) for a in arrays)
-    out = np.full((len(arrays), width), fill, dtype=np.float64)
-    valid = np.arange(width)[None, :] < np.array([len(a) for a in arrays])[:, None]
-    out[valid] = np.concatenate(arrays)
-    return out, valid
-
-
-def event_columns(above: np.ndarray, label: np.ndarray, sequence: np.ndarray | None) -> dict[str, Any]:
-    """Event-level columns of one test set (:data:`~gaft.evaluation.schema.EVENT_COLUMNS`).
-
-    ``above`` [n]: the test frame's score reaches the threshold; ``label`` [n]; ``sequence`` [n] (names or
-    :func:`~gaft.evaluation.events.sequence_codes`) of the test rows in feature-table order, which is the
-    frame order (the table has no timestamps). The alarm is the frame flag (1/1). Every column is NaN when
-    the table has no sequences.
-    """
-    if sequence is None:
-        return dict.fromkeys(EVENT_COLUMNS, math.nan)
-    report = evaluate_events(above, label, sequence, names=False)
-    return {
-        "events": report.events,
-        "event_recall": report.event_recall,
-        "mean_lead_frames": report.mean_lead_frames,
-        "false_alarms": report.false_alarms,
-        "false_alarms_per_1k": report.false_alarms_per_1k,
-    }
-
-
-def evaluate_chunk(
-    table: FeatureTable,
-    splits: list[Split],
-    folds: int,
-    beta: float,
-    probe: ProbeConfig,
-    backend: str = "batched",
-    device: str | None = None,
-) -> ChunkOutput:
-    """Train every probe of ``splits`` in one batch and score them (pure: writes nothing)."""
-    n, per_split = len(table), folds + 1  # probes per split: the inner folds, then the outer refit
-    mask = np.zeros((len(splits) * per_split, n), dtype=bool)  # [M, N]
-    for i, sp in enumerate(splits):
-        base = i * per_split
-        mask[base : base + folds, sp.train] = sp.fold[None, :] != np.arange(folds)[:, None]
-        mask[base + folds, sp.train] = True
-    groups = np.repeat([sp.direction for sp in splits], per_split)
-    if backend == "batched":
-        probes = fit_probes(table.features, table.label, mask, probe, groups=groups, device=device)
-    else:
-        probes = fit_probes_sequential(table.features, table.label, mask, probe)
-    scores = probes.scores(table.features).cpu().numpy().astype(np.float64)  # [M, N]
-
-    y, aug = table.label.astype(bool), table.is_augmented
-    oof, oof_y, test, test_y, fit_s, fit_y = [], [], [], [], [], []
-    for i, sp in enumerate(splits):
-        base = i * per_split
-        orig = ~aug[sp.train]
-        rows = sp.train[orig]  # out-of-fold scores only on originals
-        oof.append(scores[base + sp.fold[orig], rows])
-        oof_y.append(y[rows])
-        fit_s.append(scores[base + folds, rows])
-        fit_y.append(y[rows])
-        test.append(scores[base + folds, sp.test])
-        test_y.append(y[sp.test])
-    oof_s, oof_valid = _pad(oof)
-    threshold, inner_f = best_threshold(oof_s, _pad(oof_y)[0], oof_valid, beta)
-    test_s, test_valid = _pad(test)
-    c = confusion(test_s, _pad(test_y)[0], threshold, test_valid)
-    fit_pad, fit_valid = _pad(fit_s)
-    outer_f = confusion(fit_pad, _pad(fit_y)[0], threshold, fit_valid).fbeta(beta)
-    f, rec, prec, ppr = c.fbeta(beta), c.recall(), c.precision(), c.predicted_positive_rate()
-    codes = sequence_codes(table.sequence) if table.sequence is not None else None
-
-    rows = []
-    for i, sp in enumerate(splits):
-        rows.append(
-            {
-                "repetition": sp.repetition,
-                "direction": sp.direction,
-                "heldout_scenario": sp.heldout,
-                "split_id": sp.split_id,
-                "threshold": float(threshold[i]),
-                "tp": int(c.tp[i]),
-                "fp": int(c.fp[i]),
-                "fn": int(c.fn[i]),
-                "tn": int(c.tn[i]),
-                "f2": float(f[i]),
-                "recall": float(rec[i]),
-                "precision": float(prec[i]),
-                "inner_cv_f2": float(inner_f[i]),
-                "outer_train_f2": float(outer_f[i]),
-                "predicted_positive_rate": float(ppr[i]),
-                "zero_recall": int(c.tp[i] == 0),
-                **event_columns(test[i] >= threshold[i], test_y[i], None if codes is None else codes[sp.test]),
-            }
-        )
-    test_scores = {(sp.repetition, sp.direction): (test_y[i], test[i]) for i, sp in enumerate(splits)}
-    return ChunkOutput(rows=rows, test_scores=test_scores)
-
-
 # results file -----------------------------------------------------------------------------------
-
-
-def _format(value: Any) -> str:
-    return repr(value) if isinstance(value, float) else str(value)
-
-
-def _results_text(rows: list[dict[str, Any]]) -> str:
-    buffer = io.StringIO()
-    writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(RESULT_COLUMNS)
-    for row in rows:
-        writer.writerow([_format(row[c]) for c in RESULT_COLUMNS])
-    return buffer.getvalue()
 
 
 def read_results(path: Path) -> list[dict[str, Any]]:
@@ -417,7 +295,7 @@ def run_protocol(
 
     k = splitter.k
     rows = read_results(out / RESULTS_FILE) if (out / RESULTS_FILE).is_file() else []
-    writer = _tensorboard(out) if cfg.tensorboard else None
+    writer = tensorboard_writer(out) if cfg.tensorboard else None
     try:
         if features_for is not None:
             rows = _run_per_split(table, splitter, features_for, rows, out, cfg, writer)
@@ -464,7 +342,7 @@ def run_protocol(
     summary = summarise(rows, table, settings, cfg.repetitions, header, notes)
     atomic_write(out / SUMMARY_FILE, json.dumps(summary, indent=2))
     if writer is not None:
-        _log_hparams(writer, settings, summary)
+        log_hparams(writer, settings, summary)
         writer.close()
     return summary
 
@@ -474,7 +352,7 @@ def _run_chunks(table, splitter, rows, out, cfg: ProtocolConfig, writer) -> list
     repetitions, chunk = cfg.repetitions, cfg.chunk
     start = _complete_prefix(rows, splitter.k)
     rows = [r for r in rows if r["repetition"] < start]
-    bar = _progress(cfg.progress, repetitions, min(start, repetitions))
+    bar = progress_bar(cfg.progress, repetitions, min(start, repetitions))
     try:
         first_chunk = start // chunk
         for c in range(first_chunk, -(-repetitions // chunk)):
@@ -483,9 +361,9 @@ def _run_chunks(table, splitter, rows, out, cfg: ProtocolConfig, writer) -> list
             result = evaluate_chunk(table, splits, cfg.folds, cfg.beta, cfg.probe, cfg.backend, cfg.device)
             keep = [r for r in result.rows if start <= r["repetition"] < repetitions]
             rows.extend(keep)
-            atomic_write(out / RESULTS_FILE, _results_text(rows))
+            atomic_write(out / RESULTS_FILE, schema.results_text(rows))
             if writer is not None:
-                _log_chunk(writer, rows, keep, result, splitter.scenarios)
+                log_chunk(writer, rows, keep, result, splitter.scenarios)
             if bar is not None:
                 bar[0].update(bar[1], advance=len({r["repetition"] for r in keep}))
     finally:
@@ -525,61 +403,10 @@ def _run_per_split(frames, splitter, features_for, rows, out, cfg: ProtocolConfi
             scores.update(result.test_scores)
             rows = sorted([*rows, *result.rows], key=lambda r: (r["repetition"], r["direction"]))
             done.add((rep, sp.direction))
-            atomic_write(out / RESULTS_FILE, _results_text(rows))
+            atomic_write(out / RESULTS_FILE, schema.results_text(rows))
         if writer is not None and new and all((rep, d) in done for d in range(splitter.k)):
-            _log_chunk(writer, rows, [r for r in rows if r["repetition"] == rep], ChunkOutput(new, scores),
+            log_chunk(writer, rows, [r for r in rows if r["repetition"] == rep], ChunkOutput(new, scores),
                        splitter.scenarios)
     return rows
 
 
-# logging ----------------------------------------------------------------------------------------
-
-
-def _progress(enabled: bool, total: int, done: int):
-    if not enabled:
-        return None
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-    bar = Progress(
-        TextColumn("LOSO repetitions"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(), transient=False
-    )
-    bar.start()
-    return bar, bar.add_task("loso", total=total, completed=done)
-
-
-def _tensorboard(out: Path):
-    from torch.utils.tensorboard import SummaryWriter
-
-    return SummaryWriter(log_dir=str(out / "tensorboard"))
-
-
-def _log_chunk(writer, rows, new_rows, result: ChunkOutput, scenarios: list[str]) -> None:
-    reps = sorted({r["repetition"] for r in new_rows})
-    by_rep: dict[int, list[float]] = {}
-    for row in rows:
-        by_rep.setdefault(row["repetition"], []).append(row["f2"])
-    for rep in reps:
-        score = float(np.mean(by_rep[rep]))
-        running = float(np.mean([np.mean(by_rep[r]) for r in by_rep if r <= rep]))
-        writer.add_scalar("loso/f2", score, rep)
-        writer.add_scalar("loso/f2_running_mean", running, rep)
-        for name in ("recall", "precision", "inner_cv_f2", "outer_train_f2"):
-            values = [r[name] for r in new_rows if r["repetition"] == rep]
-            writer.add_scalar(f"loso/{name}", float(np.mean(values)), rep)
-    if 0 in reps:
-        for direction, name in enumerate(scenarios):
-            if (0, direction) not in result.test_scores:  # evaluated by an earlier, interrupted run
-                continue
-            labels, scores = result.test_scores[(0, direction)]
-            probs = 1.0 / (1.0 + np.exp(-scores))
-            writer.add_pr_curve(f"loso/test_pr_heldout_{name}", labels.astype(int), probs, global_step=0)
-    writer.flush()
-
-
-def _log_hparams(writer, settings: Mapping[str, Any], summary: Mapping[str, Any]) -> None:
-    flat = {k: v for k, v in settings.items() if isinstance(v, (int, float, str, bool))}
-    flat.update({f"probe.{k}": v for k, v in settings["probe"].items() if isinstance(v, (int, float, str, bool))})
-    flat["repetitions"] = summary["protocol"]["repetitions"]
-    metrics = {f"hparam/{k}": v["mean"] for k, v in summary["metrics"].items() if v["mean"] is not None}
-    if metrics:
-        writer.add_hparams(flat, metrics, run_name="hparams")

@@ -14,6 +14,7 @@ The last columns, :data:`EVENT_COLUMNS`, are event-level results on the held-out
 from __future__ import annotations
 
 import csv
+import io
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -123,3 +124,17 @@ def results_columns(rows: Sequence[Mapping[str, Any]]) -> dict[str, np.ndarray]:
         dtype = str if c in TEXT_COLUMNS else np.int64 if c in INT_COLUMNS else np.float64
         columns[c] = np.array([row[c] for row in rows], dtype=dtype)
     return columns
+
+
+def _cell_text(value: Any) -> str:
+    return repr(value) if isinstance(value, float) else str(value)
+
+
+def results_text(rows: list[dict[str, Any]]) -> str:
+    """The ``results.csv`` text of ``rows`` (floats as ``repr``, so the file reads back bit for bit)."""
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(RESULT_COLUMNS)
+    for row in rows:
+        writer.writerow([_cell_text(row[c]) for c in RESULT_COLUMNS])
+    return buffer.getvalue()
