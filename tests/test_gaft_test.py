@@ -165,3 +165,12 @@ def test_adapter_trained_on_another_backbone_is_refused(tmp_path):
 
     with pytest.raises(AdapterMismatchError, match="weights_sha256"):
         HazardFeatureExtractor("gaft_test", backbone=BackboneConfig(name="tiny", img_size=SIZE), adapter=str(file))
+
+
+def test_a_rerun_into_another_methods_folder_is_refused_before_anything_is_replaced(first_run, hazard_root, capsys):
+    out, cache = first_run
+    before = {p.name: p.stat().st_mtime_ns for p in out.iterdir() if p.is_file()}
+    assert main(_args("demo_frozen.yaml", hazard_root, out, cache, "--model.method", "frozen_other")) == 2
+    err = capsys.readouterr().err
+    assert "holds the evaluation of another method" in err and "method: recorded 'demo_frozen'" in err
+    assert {p.name: p.stat().st_mtime_ns for p in out.iterdir() if p.is_file()} == before

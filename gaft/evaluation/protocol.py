@@ -169,6 +169,31 @@ def _check_settings(out: Path, settings: dict[str, Any]) -> None:
         )
 
 
+def check_folder(out_dir: str | Path, config: ProtocolConfig | Mapping[str, Any] | None, method: str,
+                 run: int | None) -> None:
+    """Refuse, before any work, an output folder that holds the evaluation of another method, run or protocol.
+
+    The settings that depend on the features (their fingerprint, the scenarios) are checked later by
+    :func:`run_protocol`; these are the ones known before a backbone runs, so that a rerun into the wrong
+    folder replaces nothing (feature files included).
+    """
+    file = Path(out_dir) / PROTOCOL_FILE
+    if not file.is_file():
+        return
+    cfg = ProtocolConfig.coerce(config)
+    try:
+        recorded = json.loads(file.read_text()).get("settings", {})
+    except (json.JSONDecodeError, AttributeError) as err:
+        raise ProtocolError(f"{file}: not a protocol record ({err})") from err
+    requested = {"seed": int(cfg.seed), "folds": int(cfg.folds), "beta": float(cfg.beta),
+                 "normal_split_by": cfg.normal_split_by, "probe": cfg.probe.to_dict(), "chunk": int(cfg.chunk),
+                 "backend": cfg.backend, "method": method, "run": run}
+    differing = differences({k: recorded.get(k) for k in requested}, json.loads(json.dumps(requested)))
+    if differing:
+        raise ProtocolError(f"{out_dir} holds the evaluation of another method, run or protocol; use another "
+                            "output folder (nothing was changed). Differing: " + "; ".join(differing))
+
+
 @dataclass
 class ProtocolConfig:
     """Settings of the repeated-LOSO protocol; the defaults are the paper's (docs/method.md §9).

@@ -23,7 +23,7 @@ import lightning.pytorch as pl
 
 from gaft.evaluation.cache import FeatureCache, cache_key
 from gaft.evaluation.features import FeatureTable, save_features
-from gaft.evaluation.protocol import run_protocol
+from gaft.evaluation.protocol import check_folder, run_protocol
 from gaft.io import file_sha256
 from gaft.modules.extractor import HazardFeatureExtractor
 
@@ -112,6 +112,7 @@ def evaluate(trainer: pl.Trainer, extractor: HazardFeatureExtractor, datamodule,
 
     Returns the summary on rank 0 (``None`` on the other ranks, which only help extracting).
     """
+    check_folder(extractor.out_dir, extractor.protocol, extractor.method, extractor.run_index)
     extracted = extract_features(trainer, extractor, datamodule, loop="test", ckpt_path=ckpt_path)
     summary = None
     if trainer.is_global_zero:

@@ -117,8 +117,10 @@ class GaftCLI(LightningCLI):
     # Stage 2: the loops of the extractor feed the evaluation pipeline ----------------------------
     def test(self, model, datamodule=None, ckpt_path=None, **kwargs: Any) -> None:
         if isinstance(model, HazardFeatureExtractor):
+            from gaft.evaluation.protocol import check_folder
             from gaft.pipelines.hazard import evaluate
 
+            check_folder(model.out_dir, model.protocol, model.method, model.run_index)  # before config.yaml
             self._save_config(model)
             evaluate(self.trainer, model, datamodule, ckpt_path=ckpt_path)
             return
