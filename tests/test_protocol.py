@@ -184,3 +184,11 @@ def test_summary_shape(tmp_path):
     assert s["references"]["always_hazard_f2"] == pytest.approx(5 * pi / (4 * pi + 1))
     assert "from the extractor" in s["notes"]
     assert json.loads((tmp_path / "summary.json").read_text()) == s
+
+
+@pytest.mark.parametrize(("change", "key"), [({"beta": float("nan")}, "protocol.beta"),
+                                             ({"probe": {"lr": float("nan")}}, "probe.lr"),
+                                             ({"probe": {"gamma": float("inf")}}, "probe.gamma")])
+def test_non_finite_settings_are_refused_naming_the_key(change, key):
+    with pytest.raises(ValueError, match=key):
+        ProtocolConfig.coerce(change)

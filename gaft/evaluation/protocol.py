@@ -232,8 +232,8 @@ class ProtocolConfig:
         if self.repetitions < 1 or self.chunk < 1:
             raise ProtocolError(f"protocol.repetitions and protocol.chunk must be at least 1, got {self.repetitions} "
                                 f"and {self.chunk}")
-        if self.beta <= 0:
-            raise ProtocolError(f"protocol.beta must be positive, got {self.beta}")
+        if not math.isfinite(self.beta) or self.beta <= 0:
+            raise ProtocolError(f"protocol.beta must be a positive number, got {self.beta}")
         if self.normal_split_by not in ("frame", "sequence"):
             raise ProtocolError(f"protocol.normal_split_by must be 'frame' or 'sequence', got {self.normal_split_by!r}")
 

@@ -18,6 +18,7 @@ runs.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
@@ -49,6 +50,9 @@ class ProbeConfig:
     def __post_init__(self) -> None:
         if self.dtype not in ("float32", "float64"):
             raise ValueError(f"ProbeConfig.dtype must be 'float32' or 'float64', got {self.dtype!r}")
+        for key in ("lr", "weight_decay", "beta1", "beta2", "eps", "alpha", "gamma", "std_min"):
+            if not math.isfinite(getattr(self, key)):
+                raise ValueError(f"probe.{key} must be a finite number, got {getattr(self, key)}")
         if self.steps < 0 or self.lr <= 0 or self.std_min <= 0:
             raise ValueError(f"ProbeConfig needs steps >= 0, lr > 0, std_min > 0; got {self}")
         if not 0.0 <= self.alpha <= 1.0:
