@@ -70,3 +70,12 @@ def test_object_arrays_and_non_npz_are_refused(tmp_path, table):
         load_features(tmp_path / "x.npz")
     with pytest.raises(FeatureFileError, match="not found"):
         load_features(tmp_path / "missing.npz")
+
+
+def test_synthetic_table_puts_each_variant_in_its_sources_sequence():
+    from gaft.evaluation.features import synthetic_feature_table
+
+    table = synthetic_feature_table({"log": 7, "protrusion": 5}, normals=20, variants=3, dim=4, normal_sequences=2)
+    by_id = dict(zip(table.frame_id.tolist(), table.sequence.tolist()))
+    assert all(by_id[s] == q for s, q in zip(table.source.tolist(), table.sequence.tolist()))
+    assert by_id["log/0000"] == by_id["log/0002"] == "log-run000" != by_id["log/0003"]

@@ -311,7 +311,9 @@ def synthetic_feature_table(
             aug += [True] * (count * variants)
         label += [1] * count * (1 + variants)
         scen += [name] * count * (1 + variants)
-        seq += [f"{name}-run{i // 3:03d}" for i in range(count) for _ in range(1 + variants)]
+        # rows are the originals, then each original's variants: a variant is in its source's approach run
+        seq += [f"{name}-run{i // 3:03d}" for i in range(count)]
+        seq += [f"{name}-run{i // 3:03d}" for i in range(count) for _ in range(variants)]
     feats.append(rng.normal(size=(normals, dim)))
     fid += [f"normal/{i:05d}" for i in range(normals)]
     src += [f"normal/{i:05d}" for i in range(normals)]
