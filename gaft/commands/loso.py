@@ -30,7 +30,7 @@ def format_summary(summary: dict) -> str:
     m, ref = summary["metrics"], summary["references"]
 
     def ms(name: str) -> str:
-        v = m[name]
+        v = m.get(name) or {"mean": None}
         if v["mean"] is None:
             return "n/a"
         return f"{v['mean']:.4f}" + (f" ± {v['sd']:.4f}" if v["sd"] is not None else "")
@@ -45,6 +45,8 @@ def format_summary(summary: dict) -> str:
             f"  precision  {ms('precision')}",
             f"  inner-CV F2 {ms('inner_cv_f2')}, outer-train F2 {ms('outer_train_f2')}, "
             f"zero-recall directions {100 * (summary['zero_recall_rate'] or 0):.1f}%",
+            f"  events: recall {ms('event_recall')}, lead {ms('mean_lead_frames')} frames, "
+            f"false alarms per 1,000 normal frames {ms('false_alarms_per_1k')}",
             f"  references: stratified random F2 {ref['stratified_random_f2']:.4f}, "
             f"always hazard F2 {ref['always_hazard_f2']:.4f} (test prevalence {ref['prevalence']:.4f})",
         ]
