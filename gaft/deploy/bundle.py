@@ -1,0 +1,268 @@
+"""The detector bundle: one artifact with the model, its preprocessing, its threshold and where it came from.
+
+``gaft export`` writes a directory ``DETECTOR/``::
+
+    DETECTOR/detector.safetensors   tensors (float32):
+                                      backbone.<name>   the ViT's state dict: LoRA merged into the weights
+                                                        (peft's merge_and_unload), VPT prompts
+                                                        (backbone.prompt_provider.prompts) and AdaptFormer
+                                                        branches (backbone.blocks.N.mlp.{base_layer,down,up}.*)
+                                                        kept as modules
+                                      probe.weight [D]  folded probe weights, probe.bias [1]
+                                    header metadata "gaft": the JSON below, so the file alone is a bundle
+    DETECTOR/detector.json          {"format": "gaft-detector", "version": 1,
+                                     "backbone": {"name", "architecture": {img_size, patch_size, embed_dim, depth,
+                                                  num_heads, mlp_ratio, eps, num_register_tokens,
+                                                  pos_embed_interpolation, pos_embed_antialias}},
+                                     "adapter": {"kept": {"name", "init_args"} | null,   # rebuilt by the loader
+                                                 "merged": {"name", "init_args"} | null, # LoRA, in the weights
+                                                 "file", "sha256", "num_parameters"} | null,
+                                     "probe": {"pooling", "dim", "logit": "h · weight + bias",
+                                               "threshold" (on the logit), "probability_threshold" (σ of it),
+                                               "alarm": "logit >= threshold", "threshold_by", "estimate"},
+                                     "preprocess": {"input": "uint8 RGB [H, W, 3]", "size", "crop",
+                                                    "crop_rule", "resize": "area", "mean", "std"},
+                                     "outputs": {"probability": [B], "heatmap": [B, h, w], "grid": [h, w]},
+                                     "provenance": {backbone (name, weights, weights_sha256, architecture),
+                                                    adapter, hazard set, probe file sha256, gaft version,
+                                                    dates},
+                                     "onnx": {"file": "detector.onnx", "input_size": [H, W], "opset", ...}}  # optional
+    DETECTOR/detector.onnx          with ``--format onnx``: uint8 [B, H, W, 3] → probability [B], heatmap [B, h, w]
+
+:func:`read_bundle` takes the directory or the ``.safetensors`` file; :func:`build_network` rebuilds the
+model from the record without the training code (the ViT, the kept adapter's modules, the probe) and
+refuses tensors that do not fit the recorded architecture, naming the keys.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import save as save_safetensors_bytes
+
+from gaft.backbone import VisionTransformer
+from gaft.deploy.network import DetectorNetwork
+from gaft.errors import UserError
+from gaft.io import atomic_write
+from gaft.records import differences
+
+FORMAT = "gaft-detector"
+VERSION = 1
+WEIGHTS_FILE = "detector.safetensors"
+RECORD_FILE = "detector.json"
+ONNX_FILE = "detector.onnx"
+METADATA_KEY = "gaft"
+BACKBONE_PREFIX = "backbone."
+REQUIRED_KEYS = ("backbone", "adapter", "probe", "preprocess", "provenance")
+CROP_RULE = "bottom-centre square of side min(crop, H, W) at x0 = (W - side) // 2, y0 = H - side"
+
+
+class BundleError(UserError, ValueError):
+    """A bundle that cannot be read or does not fit what it says it holds; the message names file and keys."""
+
+
+def architecture_of(backbone: VisionTransformer) -> dict[str, Any]:
+    """The constructor arguments that rebuild ``backbone``'s shapes (LayerScale values come with the weights)."""
+    block = backbone.blocks[0]
+    fc1 = next(m for n, m in block.named_modules() if n.endswith("fc1"))  # also inside a kept AdaptFormer branch
+    return {
+        "img_size": int(backbone.img_size),
+        "patch_size": int(backbone.patch_size),
+        "embed_dim": int(backbone.embed_dim),
+        "depth": int(backbone.depth),
+        "num_heads": int(backbone.num_heads),
+        "mlp_ratio": fc1.out_features / backbone.embed_dim,
+        "eps": float(block.norm1.eps),
+        "num_register_tokens": int(backbone.num_register_tokens),
+        "pos_embed_interpolation": backbone.pos_embed_interpolation,
+        "pos_embed_antialias": bool(backbone.pos_embed_antialias),
+    }
+
+
+def probability_threshold(threshold: float) -> float:
+    """σ(threshold): the probability at the logit threshold (alarms stay defined on the logit)."""
+    return 1.0 / (1.0 + math.exp(-threshold)) if threshold >= 0 else math.exp(threshold) / (1.0 + math.exp(threshold))
+
+
+@dataclass
+class Bundle:
+    """A read bundle: its record (detector.json), its tensors and where it was read from."""
+
+    record: dict[str, Any]
+    tensors: dict[str, torch.Tensor]
+    source: Path
+
+    @property
+    def directory(self) -> Path:
+        return self.source.parent
+
+    @property
+    def threshold(self) -> float:
+        return float(self.record["probe"]["threshold"])
+
+
+def write_bundle(
+    directory: str | os.PathLike,
+    network: DetectorNetwork,
+    *,
+    name: str,
+    adapter: Mapping[str, Any] | None,
+    probe: Mapping[str, Any],
+    preprocess: Mapping[str, Any],
+    provenance: Mapping[str, Any],
+    extra: Mapping[str, Any] | None = None,
+) -> Path:
+    """Write ``DIRECTORY/detector.safetensors`` and ``detector.json`` (atomically); returns the directory.
+
+    Args:
+        network: the detector; its backbone holds merged LoRA weights and any kept adapter modules.
+        name: the backbone preset name (recorded).
+        adapter: ``{"kept": spec | None, "merged": spec | None, "file", "sha256", "num_parameters"}`` or ``None``.
+        probe: ``pooling``, ``threshold``, ``threshold_by``, ``estimate`` (the rest is filled in).
+        preprocess: ``size``, ``crop``, ``mean``, ``std``.
+        provenance: what the bundle was made from.
+        extra: further top-level entries (``onnx``: the graph written beside the bundle).
+    """
+    directory = Path(directory)
+    backbone = network.backbone
+    threshold = float(probe["threshold"])
+    record = {
+        "format": FORMAT,
+        "version": VERSION,
+        "backbone": {"name": name, "architecture": architecture_of(backbone)},
+        "adapter": dict(adapter) if adapter else None,
+        "probe": {
+            "pooling": network.pooling,
+            "dim": int(network.probe_weight.shape[0]),
+            "logit": "h · weight + bias (standardisation folded in; h = the pooled feature, docs/method.md §9.1)",
+            "threshold": threshold,
+            "probability_threshold": probability_threshold(threshold),
+            "alarm": "logit >= threshold",
+            **{k: v for k, v in probe.items() if k not in ("pooling", "threshold")},
+        },
+        "preprocess": {
+            "input": "uint8 RGB [H, W, 3]",
+            "size": int(preprocess["size"]),
+            "crop": int(preprocess["crop"]),
+            "crop_rule": CROP_RULE,
+            "resize": "area (cv2.INTER_AREA), rounded to uint8",
+            "mean": [float(v) for v in preprocess["mean"]],
+            "std": [float(v) for v in preprocess["std"]],
+        },
+        "outputs": {"probability": "[B] float32", "heatmap": "[B, h, w] float32 in [0, 1] (CLS rollout, min-max)",
+                    "grid": list(network.grid)},
+        "provenance": dict(provenance),
+        **dict(extra or {}),
+    }
+    text = json.dumps(record, indent=2, default=str)
+    tensors = {BACKBONE_PREFIX + k: v.detach().cpu().float().contiguous() for k, v in backbone.state_dict().items()}
+    tensors["probe.weight"] = network.probe_weight.detach().cpu().contiguous()
+    tensors["probe.bias"] = network.probe_bias.detach().cpu().contiguous()
+    directory.mkdir(parents=True, exist_ok=True)
+    atomic_write(directory / WEIGHTS_FILE, save_safetensors_bytes(tensors, metadata={METADATA_KEY: text}))
+    atomic_write(directory / RECORD_FILE, text + "\n")
+    return directory
+
+
+def _weights_path(path: Path) -> Path:
+    if path.is_dir():
+        return path / WEIGHTS_FILE
+    if path.suffix == ".json":
+        return path.with_suffix(".safetensors")
+    return path
+
+
+def read_bundle(path: str | os.PathLike) -> Bundle:
+    """Read a bundle (the ``DETECTOR`` directory or its ``detector.safetensors``); checks format and version."""
+    weights = _weights_path(Path(path))
+    if not weights.is_file():
+        raise BundleError(f"{path}: no detector bundle here (expected {weights}; write one with 'gaft export')")
+    try:
+        with safe_open(str(weights), framework="pt", device="cpu") as handle:  # memory-mapped
+            metadata = handle.metadata() or {}
+            tensors = {key: handle.get_tensor(key) for key in handle.keys()}
+    except (SafetensorError, OSError, ValueError) as err:
+        raise BundleError(f"{weights}: not a readable safetensors file ({err})") from err
+    try:
+        record, source = json.loads(metadata.get(METADATA_KEY, "null")), weights
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise BundleError(f"the record in the header of {weights} is not valid JSON ({err})") from err
+    side = weights.with_name(RECORD_FILE) if weights.name == WEIGHTS_FILE else weights.with_suffix(".json")
+    if side.is_file():
+        try:
+            written = json.loads(side.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise BundleError(f"{side} is not valid JSON ({err})") from err
+        if record is None:
+            record, source = written, side
+        elif written != record:  # the header travels with the tensors: an edited JSON would describe other ones
+            lines = differences(record, written, "{key}: {recorded} in the safetensors header, {requested} in "
+                                                 f"{side.name}")
+            raise BundleError(f"{side} differs from the record in {weights.name}; rewrite the bundle with 'gaft "
+                              "export' instead of editing it. Differing:\n  " + "\n  ".join(lines))
+    if not isinstance(record, dict) or record.get("format") != FORMAT:
+        raise BundleError(f"{source} is not a gaft detector record (expected \"format\": \"{FORMAT}\")")
+    if record.get("version") != VERSION:
+        raise BundleError(f"{source}: detector format version {record.get('version')!r}; this gaft reads {VERSION}")
+    missing = [k for k in REQUIRED_KEYS if k not in record]
+    if missing:
+        raise BundleError(f"{source}: missing key(s) {', '.join(missing)}")
+    return Bundle(record=record, tensors=tensors, source=weights)
+
+
+def _mismatch(bundle: Bundle, own: Mapping[str, torch.Tensor], given: Mapping[str, torch.Tensor]) -> list[str]:
+    missing, unexpected = sorted(set(own) - set(given)), sorted(set(given) - set(own))
+    lines = [f"{k}: {list(given[k].shape)} in the bundle, {list(own[k].shape)} for the recorded architecture"
+             for k in sorted(set(own) & set(given)) if tuple(given[k].shape) != tuple(own[k].shape)]
+    if missing:
+        lines.append(f"missing in the bundle: {', '.join(missing[:8])}{' ...' if len(missing) > 8 else ''}")
+    if unexpected:
+        lines.append(f"not in the recorded model: {', '.join(unexpected[:8])}{' ...' if len(unexpected) > 8 else ''}")
+    return lines
+
+
+def build_network(bundle: Bundle, device: str | torch.device = "cpu") -> DetectorNetwork:
+    """The :class:`DetectorNetwork` of a bundle, on ``device``, in eval mode with every parameter frozen."""
+    record = bundle.record
+    arch = record["backbone"].get("architecture")
+    if not isinstance(arch, Mapping):
+        raise BundleError(f"{bundle.source}: key 'backbone.architecture' is missing")
+    try:
+        with torch.device("meta"):  # shapes only: every value comes from the bundle
+            backbone = VisionTransformer(**arch)
+    except TypeError as err:
+        raise BundleError(f"{bundle.source}: backbone.architecture does not describe a gaft ViT ({err})") from err
+    kept = (record.get("adapter") or {}).get("kept")
+    if kept:
+        from gaft.registry import ADAPTERS
+
+        ADAPTERS.build(kept).inject(backbone)
+    given = {k[len(BACKBONE_PREFIX):]: v for k, v in bundle.tensors.items() if k.startswith(BACKBONE_PREFIX)}
+    own = backbone.state_dict()
+    problems = _mismatch(bundle, own, given)
+    weight, bias = bundle.tensors.get("probe.weight"), bundle.tensors.get("probe.bias")
+    if weight is None or bias is None:
+        problems.append("missing in the bundle: probe.weight, probe.bias")
+    elif tuple(weight.shape) != (arch.get("embed_dim"),):
+        problems.append(f"probe.weight: {list(weight.shape)} in the bundle, [{arch.get('embed_dim')}] for the "
+                        "recorded architecture")
+    if problems:
+        raise BundleError(f"{bundle.source}: the tensors do not fit the recorded backbone "
+                          f"{record['backbone'].get('name')!r} ({_describe(arch, kept)}):\n  " + "\n  ".join(problems))
+    backbone.load_state_dict(given, strict=True, assign=True)
+    network = DetectorNetwork(backbone, weight, bias, record["probe"].get("pooling", "rollout"))
+    network.requires_grad_(False)
+    return network.to(device).eval()
+
+
+def _describe(arch: Mapping[str, Any], kept: Mapping[str, Any] | None) -> str:
+    sizes = ", ".join(f"{k} {arch.get(k)}" for k in ("embed_dim", "depth", "num_heads", "img_size"))
+    return sizes + (f", adapter {kept.get('name') or kept.get('class_path')}" if kept else "")
