@@ -57,10 +57,17 @@ def write_run(
     notes: tuple[str, ...] = (),
     protocol_seed: int = 0,
     rep_delta: np.ndarray = REP_DELTA,
+    backbone: dict | None = None,
+    adapter_file: Path | None = None,
+    run_dir: Path | None = None,
 ) -> Path:
-    """Write one run directory; returns it. ``zero_recall_reps``: repetitions whose direction 1 has zero recall."""
+    """Write one run directory; returns it. ``zero_recall_reps``: repetitions whose direction 1 has zero recall.
+
+    ``backbone`` ({name, weights_sha256}) and ``adapter_file`` go into the summary as ``gaft test`` writes
+    them; ``run_dir`` puts the run directory there instead of ``root/<name>/run<NN>``.
+    """
     name = method if group is None else f"{method}_{group}_{setting}"
-    path = Path(root) / name / ("frozen" if run is None else f"run{run:02d}")
+    path = Path(run_dir) if run_dir is not None else Path(root) / name / ("frozen" if run is None else f"run{run:02d}")
     path.mkdir(parents=True, exist_ok=True)
     offset = base + run_step * (run or 0)
     rows = []
@@ -111,6 +118,10 @@ def write_run(
         },
         "notes": list(notes),
     }
+    if backbone is not None:
+        summary["backbone"] = dict(backbone)
+    if adapter_file is not None:
+        summary["adapter_file"] = str(adapter_file)
     if group is not None:
         summary.update(group=group, setting=setting, table="table3")
     (path / "summary.json").write_text(json.dumps(summary, indent=2))
@@ -162,7 +173,81 @@ def build_study(root: Path) -> Path:
             write_run(
                 root, "gaft_qkv", run, base=base, run_step=0.1, adapter_params=589_824, group="beta_kl", setting=setting
             )
+    # the reading of LoRA's alpha (docs/method.md §14 D7.1): the adapter files say which scale each row used
+    for setting, base in (("absolute", 0.26), ("ratio", 0.12)):
+        adapter = lora_adapter_file(root / "adapters" / f"alpha_{setting}.safetensors", alpha_mode=setting)
+        for run in range(2):
+            write_run(root, "gaft_qkv", run, base=base, run_step=0.1, adapter_params=589_824, group="alpha",
+                      setting=setting, adapter_file=adapter)
     return root
+
+
+def lora_adapter_file(path: Path, r: int = 32, alpha: float = 0.5, alpha_mode: str = "absolute") -> Path:
+    """A real adapter file (LoRA QKV on the tiny random ViT) with its JSON record."""
+    import warnings
+
+    from gaft.adapters import LoRAQKV
+    from gaft.adapters.io import save_adapter
+    from gaft.backbone import BackboneConfig
+
+    backbone = BackboneConfig(name="tiny")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the tiny ViT's random init warns
+        adapter = LoRAQKV(r=r, alpha=alpha, alpha_mode=alpha_mode).inject(backbone.build())
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return save_adapter(path, adapter, backbone)
+
+
+EVIDENCE = {  # (run) -> (L_geo frozen, L_geo adapted, r frozen, r adapted, L_KL)
+    0: (0.20, 0.05, 0.10, 0.80, 0.002),
+    1: (0.21, 0.07, 0.12, 0.70, 0.003),
+}
+
+
+def write_evidence(log_dir: Path, run: int, backbone: dict) -> Path:
+    """A Stage 1 evidence file (and its figure) in ``log_dir`` with the numbers of :data:`EVIDENCE`."""
+    import matplotlib.image
+
+    from gaft.evaluation.stage1_evidence import EVIDENCE_FIGURE, EVIDENCE_FILE, FORMAT, VERSION
+
+    geo_f, geo_a, r_f, r_a, kl = EVIDENCE[run]
+    record = {
+        "format": FORMAT, "version": VERSION, "frames": 12, "frames_geo": 11, "frames_kl": 12,
+        "frozen": {"loss_geo": geo_f, "corr": r_f, "corr_frames": 11},
+        "adapted": {"loss_geo": geo_a, "corr": r_a, "corr_frames": 11, "loss_kl": kl},
+        "beta_kl": 0.05, "loss": geo_a + 0.05 * kl, "split": "validation: held-out traversal sequences",
+        "adapter_weights": "best.adapter.safetensors", "epoch": 2, "global_step": 30, "seed": run,
+        "backbone": dict(backbone), "random_init": backbone.get("weights") is None, "figure": EVIDENCE_FIGURE,
+        "figure_frames": ["f000"], "per_frame": {"frame_id": []},
+    }  # fmt: skip
+    log_dir.mkdir(parents=True, exist_ok=True)
+    (log_dir / EVIDENCE_FILE).write_text(json.dumps(record))
+    matplotlib.image.imsave(log_dir / EVIDENCE_FIGURE, np.linspace(0, 1, 64).reshape(8, 8))
+    return log_dir / EVIDENCE_FILE
+
+
+def build_demo_study(root: Path) -> Path:
+    """A study folder as ``gaft study`` lays it out, on a tiny random ViT: frozen and GAFT QKV+MLP (2 runs).
+
+    ``OUT/frozen_rollout/loso``, ``OUT/gaft_qkv_mlp/run<k>/{stage1,loso}`` with adapter files recording a
+    random init, Stage 1 evidence (:data:`EVIDENCE`) beside run 0's checkpoints and run 1's only in the
+    study layout (its adapter path is gone); returns ``OUT``.
+    """
+    from gaft.adapters.io import read_adapter_record
+
+    out = Path(root)
+    backbone = None
+    for run in range(2):
+        stage1 = out / "gaft_qkv_mlp" / f"run{run}" / "stage1"
+        adapter = lora_adapter_file(stage1 / "checkpoints" / "best.adapter.safetensors")
+        record = read_adapter_record(adapter)["backbone"]
+        backbone = {"name": record["name"], "weights_sha256": record["weights_sha256"]}
+        write_evidence(stage1, run, record)
+        listed = adapter if run == 0 else out / "moved" / "best.adapter.safetensors"
+        write_run(out, "gaft_qkv_mlp", run, base=0.01, run_step=0.01, adapter_params=2_064_384, backbone=backbone,
+                  adapter_file=listed, run_dir=out / "gaft_qkv_mlp" / f"run{run}" / "loso")
+    write_run(out, "frozen_rollout", None, base=0.02, backbone=backbone, run_dir=out / "frozen_rollout" / "loso")
+    return out
 
 
 def evaluations(rows: list[tuple]) -> Evaluations:

@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 import pytest
-from report_fixtures import LEAKAGE_NOTE, PREVALENCE, build_study, write_run
+from report_fixtures import EVIDENCE, LEAKAGE_NOTE, PREVALENCE, build_demo_study, build_study, write_run
 
 from gaft.cli import main
 from gaft.evaluation.report import build_report
@@ -65,6 +65,11 @@ def test_table1_cells(report):
     markdown = (out / "table1.md").read_text()
     assert "| GAFT QKV+MLP | 2.06M | 0.3500 ± 0.0500 |" in markdown
     assert "| VPT | 0.05M |" in markdown and "| Frozen DINOv2 | none | 0.0600 ± 0.0163 |" in markdown
+    # the best single run, as the paper quotes one (GAFT QKV+MLP best run F2 = 0.570)
+    assert (float(gaft["best_run_f2"]), gaft["best_run"], float(gaft["paper_best_run_f2"])) == (
+        pytest.approx(0.40), "2", 0.570)
+    assert frozen["best_run_f2"] == "" and _row(rows, method="gaft_qkv")["paper_best_run_f2"] == ""
+    assert "| 0.4000 (run 2) |" in markdown and markdown.rstrip().endswith("| 0.570 |")
 
 
 def test_table2_cells(report):
@@ -93,9 +98,27 @@ def test_table3_cells(report):
     assert float(_row(rows, group="beta_kl", setting="0.05")["paper_f2"]) == 0.2587
     assert {r["method"] for r in rows if r["kind"] == "reference"} == {"stratified_random", "always_hazard"}
     assert (
-        "| β_kl, QKV/RANSAC | 0.001 | GAFT QKV | 0.1100 ± 0.0707 | runs | 2 × 4 | 0.0596 ± 0.0624 |"
+        "| β_kl, QKV/RANSAC | 0.001 | GAFT QKV | 0.1100 ± 0.0707 | runs | 2 × 4 | — | 0.0596 ± 0.0624 |"
         in (out / "table3.md").read_text()
     )
+
+
+def test_table3_has_the_lora_alpha_rows_with_their_scales(report):
+    out, _ = report
+    rows = _csv(out / "table3.csv")
+    alpha = [r for r in rows if r["group"] == "alpha"]
+    assert [r["setting"] for r in alpha] == ["absolute", "ratio"]
+    absolute, ratio = alpha
+    assert float(ratio["f2_mean"]) == pytest.approx(0.17)  # run means 0.12, 0.22
+    assert float(absolute["lora_scale"]) == 0.5 and float(ratio["lora_scale"]) == pytest.approx(0.5 / 32)
+    assert ratio["paper_f2"] == "" and ratio["factor"] == "LoRA α reading, QKV/RANSAC, r=32"
+    # the groups in the paper's order, gaft's own alpha row after rank and before the prior variants
+    groups = [r["group"] for r in rows if r["kind"] == "entry"]
+    assert groups == ["pooling"] * 3 + ["beta_kl"] * 2 + ["alpha"] * 2
+    markdown = (out / "table3.md").read_text()
+    assert "| LoRA α reading, QKV/RANSAC, r=32 | ratio | GAFT QKV | 0.1700 ± 0.0707 | runs | 2 × 4 | 0.0156 | — |" \
+        in markdown
+    assert "α/r = 0.0156 (`alpha_mode: ratio`" in markdown and "D7.1" in markdown
 
 
 def test_paired_delta_f2(report):
@@ -146,6 +169,67 @@ def test_cli_report_and_missing_reference(tmp_path, capsys):
     assert "not a directory" in capsys.readouterr().err
 
 
+# a study of another backbone: honest labels and the Stage 1 evidence ------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    out = build_demo_study(tmp_path_factory.mktemp("demo") / "study")
+    loso = [out / "frozen_rollout" / "loso", *(out / "gaft_qkv_mlp" / f"run{k}" / "loso" for k in range(2))]
+    return out, build_report(loso, out / "report", draws=200, seed=0)  # as gaft study passes them
+
+
+def test_a_tiny_random_backbone_is_not_called_dinov2(demo):
+    out, result = demo
+    report = out / "report"
+    names = {r["method"]: r["name"] for r in _csv(report / "table1.csv")}
+    assert names["frozen_rollout"] == "Frozen tiny ViT, random init"  # known random: same values as the adapters'
+    assert names["gaft_qkv_mlp"] == "GAFT QKV+MLP"
+    assert result["backbones"]["frozen_rollout"] == {"name": "tiny", "random_init": True,
+                                                     "text": "tiny ViT, random init"}
+    for table in ("table1.md", "table2.md", "paired.md", "events.md", "table3.md"):
+        assert "DINOv2" not in (report / table).read_text(), table
+    assert _csv(report / "paired.csv")[0]["name_b"] == "Frozen tiny ViT, random init"
+    first = (report / "report.md").read_text().split("\n## ")[0]
+    assert "not comparable" in first and "tiny ViT, random init" in first
+
+
+def test_the_report_shows_the_stage1_evidence_of_each_run(demo):
+    out, result = demo
+    report = out / "report"
+    rows = _csv(report / "stage1.csv")
+    assert [(r["entry"], r["run"]) for r in rows] == [("gaft_qkv_mlp", "0"), ("gaft_qkv_mlp", "1")]
+    for row in rows:
+        geo_f, geo_a, r_f, r_a, kl = EVIDENCE[int(row["run"])]
+        got = [float(row[k]) for k in ("loss_geo_frozen", "loss_geo_adapted", "corr_frozen", "corr_adapted", "loss_kl")]
+        assert got == pytest.approx([geo_f, geo_a, r_f, r_a, kl])
+        assert (report / row["figure"]).is_file() and row["backbone"] == "tiny, random init"
+    # run 0 is found beside its adapter's checkpoints, run 1 (adapter moved) in the study layout
+    assert rows[0]["path"].endswith("run0/stage1/stage1_evidence.json")
+    assert rows[1]["path"].endswith("run1/stage1/stage1_evidence.json")
+    text = (report / "report.md").read_text()
+    assert "## Stage 1 evidence" in text and "| gaft_qkv_mlp | 0 | 11 / 12 | 0.2000 | 0.0500 | 0.100 | 0.800 |" in text
+    assert "![Stage 1 evidence: gaft_qkv_mlp, run 0](stage1/gaft_qkv_mlp_run0.png)" in text
+    assert "stage1/gaft_qkv_mlp_run1.png" in (report / "stage1.md").read_text()  # linked, not embedded
+    assert "stage1/gaft_qkv_mlp_run1.png" not in text.split("## Stage 1 evidence")[1].split("\n\n", 3)[-1]
+    assert result["stage1"][0]["corr_adapted"] == 0.8
+
+
+def test_gaft_report_accepts_stage1_folders_and_notes_missing_evidence(demo, tmp_path):
+    from report_fixtures import lora_adapter_file, write_evidence
+
+    out, _ = demo
+    other = tmp_path / "lone" / "stage1"  # a Stage 1 run no evaluation uses
+    write_evidence(other, 1, {"name": "tiny", "weights": None, "weights_sha256": "0" * 64})
+    adapter = lora_adapter_file(tmp_path / "old" / "checkpoints" / "best.adapter.safetensors")  # no evidence
+    write_run(tmp_path / "runs", "gaft_qkv", 0, base=0.2, adapter_file=adapter)
+    result = build_report([out / "frozen_rollout", out / "gaft_qkv_mlp", tmp_path / "runs", other],
+                          tmp_path / "report", draws=100, seed=0)
+    entries = [(r["entry"], r["run"]) for r in result["stage1"]]
+    assert entries == [("gaft_qkv_mlp", 0), ("gaft_qkv_mlp", 1), ("/".join(other.parts[-3:]), 1)]
+    assert any("gaft_qkv: no Stage 1 evidence" in n for n in result["notes"])
+
+
 def test_report_is_reproducible(tmp_path):
     build_study(tmp_path / "runs")
     first = build_report(tmp_path / "runs", tmp_path / "a", draws=300, seed=5)
@@ -153,3 +237,17 @@ def test_report_is_reproducible(tmp_path):
     assert [r.get("low") for r in first["paired"]] == [r.get("low") for r in second["paired"]]
     assert (tmp_path / "a" / "paired.csv").read_text() == (tmp_path / "b" / "paired.csv").read_text()
     assert np.isfinite([r["f2_mean"] for r in first["table1"]]).all()
+
+
+def test_the_lora_scale_note_says_whether_the_rank_rows_held_the_scale():
+    from gaft.evaluation.report.tables import table3_markdown
+
+    def rows(scales):
+        return [{"kind": "entry", "group": "rank", "factor": "Rank", "setting": str(r), "method": "gaft_qkv",
+                 "f2_mean": 0.1, "f2_sd": 0.01, "sd_over": "runs", "n_runs": 5, "n_repetitions": 50, "lora_scale": s}
+                for r, s in scales.items()]  # fmt: skip
+
+    held = table3_markdown(rows({8: 0.5, 16: 0.5, 32: 0.5}))
+    assert "The rank rows keep one scale (0.5) at every r" in held and "| 0.5 |" in held
+    moved = table3_markdown(rows({8: 0.5 / 8, 32: 0.5 / 32}))
+    assert "The rank rows' scale changes with r" in moved and "| 0.0625 |" in moved

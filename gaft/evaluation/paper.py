@@ -39,6 +39,7 @@ GROUP_NAMES = {
     "pooling": "Frozen pooling",
     "beta_kl": "β_kl, QKV/RANSAC",
     "rank": "Rank, QKV/RANSAC, β_kl=0.05",
+    "alpha": "LoRA α reading, QKV/RANSAC, r=32",  # gaft's own row (docs/method.md §14 D7.1), not in the paper
     "prior": "Prior variant",
 }
 
@@ -65,6 +66,9 @@ TABLE1 = {
 
 # within-run SD of F2 over 50 repetitions, averaged over ten adapters (text of §Main Results)
 WITHIN_RUN_SD = {"gaft_qkv": 0.0575, "gaft_qkv_mlp": 0.0536}
+
+# the best single Stage 1 run's repeated-LOSO F2 (abstract: "the best-performing GAFT model achieves 0.570")
+BEST_RUN_F2 = {"gaft_qkv_mlp": 0.570}
 
 
 @dataclass(frozen=True)
@@ -131,6 +135,23 @@ def table3_value(method: str, group: str, setting: str | None) -> tuple[float, f
     return None
 
 
-def display_name(method: str) -> str:
-    """The paper's name of a method, or the method name itself."""
-    return DISPLAY_NAMES.get(method, method)
+DINOV2 = "DINOv2"
+
+
+def display_name(method: str, backbone: str = DINOV2) -> str:
+    """The paper's name of a method, or the method name itself.
+
+    ``backbone`` says what the backbone is when it is not DINOv2 with its weights (``tiny ViT, random
+    init``): it then replaces "DINOv2" in the name ("Frozen tiny ViT, random init"), so a report never
+    calls another backbone DINOv2.
+    """
+    name = DISPLAY_NAMES.get(method, method)
+    return name if backbone == DINOV2 else name.replace(DINOV2, backbone)
+
+
+def short_name(method: str, backbone: str = DINOV2) -> str:
+    """Figure 2's label of a method; a frozen backbone that is not DINOv2 says what it is."""
+    name = SHORT_NAMES.get(method, method)
+    if backbone != DINOV2 and method.startswith("frozen"):
+        name = f"{name} ({backbone})"
+    return name

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import lightning.pytorch as pl
@@ -143,6 +144,7 @@ class Stage1Evidence(pl.Callback):
                      "(val_frac 0), nothing evaluated",
             "adapter_weights": best.name if best is not None else "end of fit",
             "epoch": int(trainer.current_epoch), "global_step": int(trainer.global_step),
+            "seed": int(os.environ["PL_GLOBAL_SEED"]) if os.environ.get("PL_GLOBAL_SEED") else None,
             "adapter": pl_module.adapter_spec,
             "adapter_parameters": int(pl_module.adapter.num_parameters()),
             "backbone": backbone_record(config, pl_module.weights_sha256),

@@ -4,8 +4,11 @@
 computes the statistics of :mod:`gaft.evaluation.stats`, sets the paper's figures beside ours where the
 method names match (:mod:`~gaft.evaluation.report.tables`), draws Figure 2
 (:mod:`~gaft.evaluation.report.figure`) and writes ``table1.{md,csv}``, ``table2.{md,csv}``,
-``table3.{md,csv}``, ``paired.{md,csv}``, ``events.{md,csv}`` (event level), ``figure2.png``, ``report.md``
+``table3.{md,csv}``, ``paired.{md,csv}``, ``events.{md,csv}`` (event level), ``stage1.{md,csv}`` and
+``stage1/*.png`` (Stage 1 evidence, :mod:`~gaft.evaluation.report.stage1`), ``figure2.png``, ``report.md``
 (:mod:`~gaft.evaluation.report.text`) and ``report.json`` to the output directory, each atomically.
+Backbones are named for what they are (:mod:`gaft.evaluation.provenance`): a frozen tiny random ViT is
+not "Frozen DINOv2", and report.md then says first that the paper's columns are not comparable.
 """
 
 from __future__ import annotations
@@ -15,8 +18,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from gaft.evaluation.provenance import adapter_record, backbones, lora_scale
 from gaft.evaluation.report.cells import csv_text, jsonable
 from gaft.evaluation.report.figure import figure2
+from gaft.evaluation.report.stage1 import STAGE1_COLUMNS, figure_files, stage1_markdown, stage1_runs, stage1_table
 from gaft.evaluation.report.tables import (
     EVENT_TABLE_COLUMNS,
     PAIRED_COLUMNS,
@@ -51,7 +56,8 @@ def build_report(
     """Build the study report from run directories (or folders of them) into ``out_dir``.
 
     Args:
-        run_dirs: run directories (with summary.json and results.csv) or folders searched for them.
+        run_dirs: run directories (with summary.json and results.csv) or folders searched for them; Stage 1
+            folders (with stage1_evidence.json) may be given too, their evidence joins the Stage 1 table.
         out_dir: where the tables, figure and report.md are written (atomically).
         reference: the method every other Table 1 method is compared with in paired ΔF2.
         draws: hierarchical-bootstrap draws per comparison.
@@ -59,25 +65,31 @@ def build_report(
         progress: show a progress bar over the bootstrap comparisons.
 
     Returns:
-        JSON-ready dict with keys table1, table2, table3, paired, events (lists of row dicts), notes, files
-        (name → path), reference, draws, seed; also written as report.json.
+        JSON-ready dict with keys table1, table2, table3, paired, events, stage1 (lists of row dicts), backbones
+        (entry → backbone), notes, files (name → path), reference, draws, seed; also written as report.json.
     """
     if isinstance(run_dirs, str | Path):
         run_dirs = [run_dirs]
     if draws < 1:
         raise ValueError(f"draws must be at least 1, got {draws}")
     out = Path(out_dir)
-    evaluations = load_runs(run_dirs)
+    evaluations = load_runs(run_dirs)  # a Stage 1 folder among them holds no run directory and adds none
     report_notes: list[str] = []
     summary_notes = collect_notes(evaluations)
     protocol = protocol_text(evaluations, report_notes)
     refs = checked_references(evaluations, report_notes)
 
+    runs1 = stage1_runs(evaluations, run_dirs, report_notes)
+    found = backbones(evaluations.runs, [r.record for r in runs1])
+    names = {label: b.text for label, b in found.items()}
+    scales = {label: lora_scale(adapter_record(infos[0])) for label, infos in evaluations.entries().items()}
     labels = table1_labels(evaluations)
-    rows1 = table1(evaluations, labels, refs, report_notes)
-    rows2 = table2(evaluations, labels, refs)
-    rows3 = table3(evaluations, refs)
-    rows_events = event_table(evaluations, [*labels, *(lab for lab in evaluations.entries() if lab not in labels)])
+    rows1 = table1(evaluations, labels, refs, report_notes, names)
+    rows2 = table2(evaluations, labels, refs, names)
+    rows3 = table3(evaluations, refs, names, scales)
+    rows_events = event_table(evaluations, [*labels, *(lab for lab in evaluations.entries() if lab not in labels)],
+                              names)
+    rows_stage1 = stage1_table(runs1)
 
     if reference in evaluations.labels():
         others = [lab for lab in labels if lab != reference]
@@ -87,10 +99,11 @@ def build_report(
             with Progress(transient=True) as bar:
                 task = bar.add_task(f"bootstrap ({draws} draws)", total=len(others))
                 paired = paired_table(
-                    evaluations, reference, labels, draws, seed, report_notes, progress=lambda: bar.advance(task)
+                    evaluations, reference, labels, draws, seed, report_notes, progress=lambda: bar.advance(task),
+                    backbones=names,
                 )
         else:
-            paired = paired_table(evaluations, reference, labels, draws, seed, report_notes)
+            paired = paired_table(evaluations, reference, labels, draws, seed, report_notes, backbones=names)
     else:
         paired = []
         report_notes.append(f"reference method {reference!r} is not among the runs; no paired ΔF2 computed")
@@ -99,10 +112,11 @@ def build_report(
         "table1": table1_markdown(rows1),
         "table2": table2_markdown(rows2),
         "table3": table3_markdown(rows3),
-        "paired": paired_markdown(paired, reference),
+        "paired": paired_markdown(paired, reference, names),
         "events": event_table_markdown(rows_events),
+        "stage1": stage1_markdown(rows_stage1),
     }
-    png = figure2(evaluations, labels, paired, refs, reference, seed)
+    png = figure2(evaluations, labels, paired, refs, reference, seed, names)
     files: dict[str, Path] = {}
     for name, columns, rows in (
         ("table1", TABLE1_COLUMNS, rows1),
@@ -110,6 +124,7 @@ def build_report(
         ("table3", TABLE3_COLUMNS, rows3),
         ("paired", PAIRED_COLUMNS, paired),
         ("events", EVENT_TABLE_COLUMNS, rows_events),
+        ("stage1", STAGE1_COLUMNS, rows_stage1),
     ):
         files[f"{name}.md"] = out / f"{name}.md"
         atomic_write(files[f"{name}.md"], markdown[name])
@@ -117,10 +132,19 @@ def build_report(
         atomic_write(files[f"{name}.csv"], csv_text(rows, columns))
     files["figure2.png"] = out / "figure2.png"
     atomic_write(files["figure2.png"], png)
+    for name, data in figure_files(runs1).items():
+        files[name] = out / name
+        atomic_write(files[name], data)
+    shown: dict[str, tuple[str, str]] = {}  # one figure per Stage 1 entry in report.md: its first run's
+    for row in rows_stage1:
+        if row["figure"] and row["entry"] not in shown:
+            run = "" if row["run"] is None else f", run {row['run']}"
+            shown[row["entry"]] = (f"{row['entry']}{run}", row["figure"])
     files["report.md"] = out / "report.md"
     atomic_write(
         files["report.md"],
-        report_markdown(evaluations, markdown, refs, reference, draws, seed, protocol, summary_notes, report_notes),
+        report_markdown(evaluations, markdown, refs, reference, draws, seed, protocol, summary_notes, report_notes,
+                        names, list(shown.values())),
     )
     files["report.json"] = out / "report.json"
     result = {
@@ -133,6 +157,8 @@ def build_report(
         "table3": rows3,
         "paired": paired,
         "events": rows_events,
+        "stage1": rows_stage1,
+        "backbones": {lab: {"name": b.name, "random_init": b.random_init, "text": b.text} for lab, b in found.items()},
         "notes": summary_notes + report_notes,
         "run_dirs": [str(i.path) for i in evaluations.runs],
         "files": {k: str(v) for k, v in files.items()},

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import io
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
@@ -21,8 +21,16 @@ def figure2(
     refs: dict[str, float],
     reference: str,
     seed: int,
+    backbones: Mapping[str, str] | None = None,
 ) -> bytes:
-    """Figure 2 as PNG bytes: left, F2 per repetition, run and method; right, paired ΔF2 with intervals."""
+    """Figure 2 as PNG bytes: left, F2 per repetition, run and method; right, paired ΔF2 with intervals.
+
+    ``backbones`` (entry → backbone text) labels a frozen backbone that is not DINOv2 for what it is.
+    """
+
+    def short(label: str) -> str:
+        return paper.short_name(label, (backbones or {}).get(label, paper.DINOV2))
+
     import matplotlib
 
     matplotlib.use("Agg")
@@ -78,7 +86,7 @@ def figure2(
         )
     pi_line = left.axhline(refs["stratified_random_f2"], color="0.35", ls="--", lw=1.1, zorder=0)
     always_line = left.axhline(refs["always_hazard_f2"], color="tab:red", ls=":", lw=1.3, zorder=0)
-    left.set_xticks(range(len(labels)), [_two_lines(paper.SHORT_NAMES.get(lab, lab)) for lab in labels])
+    left.set_xticks(range(len(labels)), [_two_lines(short(lab)) for lab in labels])
     left.set_xlim(-0.6, len(labels) - 0.4)
     left.set_ylabel("LOSO $F_2$")
     left.set_title("Repeated-LOSO $F_2$")
@@ -107,7 +115,7 @@ def figure2(
     top = np.nanmax([*scores.score, refs["always_hazard_f2"]])
     left.set_ylim(min(0.0, np.nanmin(scores.score)) - 0.02, top * 1.12 + 0.12)  # headroom for the legend
 
-    short_ref = paper.SHORT_NAMES.get(reference, reference)
+    short_ref = short(reference)
     if paired:
         y = np.arange(len(paired))[::-1]  # first comparison on top
         with_paper = False
@@ -134,7 +142,7 @@ def figure2(
                     zorder=2,
                 )
         right.axvline(0.0, color="0.3", lw=1.0, zorder=0)
-        right.set_yticks(y, [f"vs {_two_lines(paper.SHORT_NAMES.get(r['b'], r['b']))}" for r in paired])
+        right.set_yticks(y, [f"vs {_two_lines(short(r['b']))}" for r in paired])
         right.set_ylim(-0.7, len(paired) - 0.3)
         handles = [Line2D([], [], ls="-", marker="o", color="0.2", label="ours, 95% CI")]
         if with_paper:
@@ -156,8 +164,13 @@ def figure2(
 
 
 def _two_lines(name: str) -> str:
-    """Break a long tick label at its first space so that neighbouring labels do not collide."""
-    return name.replace(" ", "\n", 1) if len(name) > 9 else name
+    """Break a long tick label at its first space (and a qualifier in brackets onto its own line)."""
+    name, bracket, rest = name.partition(" (")
+    name = name.replace(" ", "\n", 1) if len(name) > 9 else name
+    if not bracket:
+        return name
+    qualifier = rest.replace(", ", ",\n")
+    return f"{name}\n({qualifier}"
 
 
 def _finite(value: float) -> float:

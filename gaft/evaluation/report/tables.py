@@ -2,18 +2,20 @@
 
 Every table is a list of row dicts (the CSV's columns, :data:`TABLE1_COLUMNS` and so on) with the paper's
 figures beside ours where the method names match; ``*_markdown`` renders the rows for report.md.
+``backbones`` (entry → what its backbone is, :class:`gaft.evaluation.provenance.Backbone` ``text``) names
+a frozen backbone that is not DINOv2 for what it is ("Frozen tiny ViT, random init").
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
 from gaft.evaluation import paper
-from gaft.evaluation.evaluations import Evaluations, RunInfo
-from gaft.evaluation.report.cells import format_params, interval, markdown_table, num, pm
+from gaft.evaluation.evaluations import NO_RUN, Evaluations, RunInfo
+from gaft.evaluation.report.cells import DASH, format_params, interval, markdown_table, missing, num, pm
 from gaft.evaluation.stats import MethodStats, PairingError, compare, run_and_method_stats
 
 CI_LEVEL = 0.95
@@ -38,6 +40,11 @@ def _setting_order(setting: str | None) -> tuple[int, float, str]:
         return (2, 0.0, key)
 
 
+def entry_name(label: str, backbones: Mapping[str, str] | None = None) -> str:
+    """The name a table shows for an entry: the paper's, with the backbone said where it is not DINOv2."""
+    return paper.display_name(label, (backbones or {}).get(label, paper.DINOV2))
+
+
 def table1_labels(evaluations: Evaluations) -> list[str]:
     """The entries of Table 1 (methods outside ablations and pooling controls), in the paper's order."""
     entries = evaluations.entries()
@@ -56,7 +63,8 @@ def _adapter_params(infos: Sequence[RunInfo], notes: list[str]) -> int | None:
 TABLE1_COLUMNS = (
     "kind", "method", "name", "adapter_params", "f2_mean", "f2_sd", "sd_over", "recall_mean", "recall_sd",
     "precision_mean", "precision_sd", "within_run_sd", "n_runs", "n_repetitions", "paper_adapter_params",
-    "paper_f2", "paper_recall", "paper_precision", "paper_within_run_sd",
+    "paper_f2", "paper_recall", "paper_precision", "paper_within_run_sd", "best_run_f2", "best_run",
+    "paper_best_run_f2",
 )  # fmt: skip
 TABLE2_COLUMNS = (
     "kind", "method", "name", "inner_cv_f2", "inner_cv_f2_sd", "outer_train_f2", "outer_train_f2_sd", "loso_f2",
@@ -65,7 +73,7 @@ TABLE2_COLUMNS = (
 )  # fmt: skip
 TABLE3_COLUMNS = (
     "kind", "group", "factor", "setting", "method", "label", "f2_mean", "f2_sd", "sd_over", "n_runs",
-    "n_repetitions", "paper_f2", "paper_f2_sd",
+    "n_repetitions", "paper_f2", "paper_f2_sd", "lora_scale",
 )  # fmt: skip
 EVENT_TABLE_COLUMNS = (
     "kind", "method", "name", "event_recall_mean", "event_recall_sd", "mean_lead_frames_mean", "mean_lead_frames_sd",
@@ -105,9 +113,26 @@ def _reference_rows(refs: dict[str, float]) -> list[dict[str, Any]]:
     ]
 
 
-def table1(evaluations: Evaluations, labels: Sequence[str], refs: dict[str, float], notes: list[str]) -> list[dict]:
-    """Rows of Table 1: trivial references, then each method's F2, recall, precision (mean ± SD of run means)."""
+def _best_runs(evaluations: Evaluations) -> dict[str, tuple[int, float]]:
+    """Entry → (run, mean F2 over its repetitions) of its best Stage 1 run; entries without runs are absent."""
+    runs = run_and_method_stats(evaluations, "f2")[0]
+    best: dict[str, tuple[int, float]] = {}
+    for label, run, mean in zip(runs.label, runs.run, runs.mean):
+        if run == NO_RUN or not np.isfinite(mean):
+            continue
+        if str(label) not in best or mean > best[str(label)][1]:
+            best[str(label)] = (int(run), float(mean))
+    return best
+
+
+def table1(evaluations: Evaluations, labels: Sequence[str], refs: dict[str, float], notes: list[str],
+           backbones: Mapping[str, str] | None = None) -> list[dict]:
+    """Rows of Table 1: trivial references, then each method's F2, recall, precision (mean ± SD of run means).
+
+    ``best_run_f2`` is the best single run's mean F2 (``best_run`` its index), as the paper quotes one.
+    """
     stats = _stats_by_metric(evaluations, ("f2", "recall", "precision"))
+    best = _best_runs(evaluations)
     infos = evaluations.entries()
     rows: list[dict[str, Any]] = []
     for ref in _reference_rows(refs):
@@ -133,7 +158,7 @@ def table1(evaluations: Evaluations, labels: Sequence[str], refs: dict[str, floa
             {
                 "kind": "method",
                 "method": label,
-                "name": paper.display_name(label),
+                "name": entry_name(label, backbones),
                 "adapter_params": _adapter_params(infos[label], notes),
                 "f2_mean": f2["mean"],
                 "f2_sd": f2["sd"],
@@ -150,6 +175,9 @@ def table1(evaluations: Evaluations, labels: Sequence[str], refs: dict[str, floa
                 "paper_recall": known.recall if known else None,
                 "paper_precision": known.precision if known else None,
                 "paper_within_run_sd": paper.WITHIN_RUN_SD.get(label),
+                "best_run_f2": best[label][1] if label in best else None,
+                "best_run": best[label][0] if label in best else None,
+                "paper_best_run_f2": paper.BEST_RUN_F2.get(label),
             }
         )
     return rows
@@ -163,26 +191,30 @@ def table1_markdown(rows: Sequence[dict]) -> str:
         "Recall",
         "Precision",
         "Within-run SD",
+        "Best run F2",
         "Runs × reps",
         "Paper params",
         "Paper F2",
         "Paper recall",
         "Paper precision",
+        "Paper best run F2",
     )
     body = []
     for r in rows:
         runs = "—" if r["kind"] == "reference" else f"{r['n_runs']} × {r['n_repetitions']}"
         params = "—" if r["kind"] == "reference" else format_params(r.get("adapter_params"))
+        best = DASH if missing(r.get("best_run_f2")) else f"{r['best_run_f2']:.4f} (run {r['best_run']})"
         body.append((
             r["name"], params, pm(r["f2_mean"], r.get("f2_sd")), pm(r["recall_mean"], r.get("recall_sd"), 3),
-            pm(r["precision_mean"], r.get("precision_sd"), 3), num(r.get("within_run_sd")), runs,
+            pm(r["precision_mean"], r.get("precision_sd"), 3), num(r.get("within_run_sd")), best, runs,
             r.get("paper_adapter_params") or "—", num(r.get("paper_f2")), num(r.get("paper_recall"), 3),
-            num(r.get("paper_precision"), 3),
+            num(r.get("paper_precision"), 3), num(r.get("paper_best_run_f2"), 3),
         ))  # fmt: skip
     return markdown_table(header, body)
 
 
-def table2(evaluations: Evaluations, labels: Sequence[str], refs: dict[str, float]) -> list[dict]:
+def table2(evaluations: Evaluations, labels: Sequence[str], refs: dict[str, float],
+           backbones: Mapping[str, str] | None = None) -> list[dict]:
     """Rows of Table 2: within-scenario fit (inner-CV, outer-train F2) vs LOSO transfer, per method."""
     metrics = ("inner_cv_f2", "outer_train_f2", "f2", "predicted_positive_rate", "zero_recall")
     stats = _stats_by_metric(evaluations, metrics)
@@ -206,7 +238,7 @@ def table2(evaluations: Evaluations, labels: Sequence[str], refs: dict[str, floa
             {
                 "kind": "method",
                 "method": label,
-                "name": paper.display_name(label),
+                "name": entry_name(label, backbones),
                 "inner_cv_f2": s["inner_cv_f2"]["mean"],
                 "inner_cv_f2_sd": s["inner_cv_f2"]["sd"],
                 "outer_train_f2": s["outer_train_f2"]["mean"],
@@ -273,8 +305,13 @@ def _table3_entries(evaluations: Evaluations) -> list[tuple[str, str, str, str]]
     return sorted(entries, key=key)
 
 
-def table3(evaluations: Evaluations, refs: dict[str, float]) -> list[dict]:
-    """Rows of Table 3: frozen pooling control and the ablations (from summaries' group/setting)."""
+def table3(evaluations: Evaluations, refs: dict[str, float], backbones: Mapping[str, str] | None = None,
+           lora_scales: Mapping[str, float | None] | None = None) -> list[dict]:
+    """Rows of Table 3: frozen pooling control and the ablations (from summaries' group/setting).
+
+    ``lora_scales`` (entry → the factor in front of B A, :func:`gaft.evaluation.provenance.lora_scale`) fills
+    ``lora_scale``: it shows that the rank rows keep one scale and what the α-reading rows change.
+    """
     stats = run_and_method_stats(evaluations, "f2")[1]
     rows: list[dict[str, Any]] = []
     for group, setting, method, label in _table3_entries(evaluations):
@@ -288,6 +325,7 @@ def table3(evaluations: Evaluations, refs: dict[str, float]) -> list[dict]:
                 "setting": setting,
                 "method": method,
                 "label": label,
+                "name": paper.display_name(method, (backbones or {}).get(label, paper.DINOV2)),
                 "f2_mean": s["mean"],
                 "f2_sd": s["sd"],
                 "sd_over": s["sd_over"],
@@ -295,6 +333,7 @@ def table3(evaluations: Evaluations, refs: dict[str, float]) -> list[dict]:
                 "n_repetitions": s["n_repetitions"],
                 "paper_f2": known[0] if known else None,
                 "paper_f2_sd": known[1] if known else None,
+                "lora_scale": (lora_scales or {}).get(label),
             }
         )
     for ref in _reference_rows(refs):
@@ -303,20 +342,43 @@ def table3(evaluations: Evaluations, refs: dict[str, float]) -> list[dict]:
 
 
 def table3_markdown(rows: Sequence[dict]) -> str:
-    header = ("Factor", "Setting", "Method", "F2", "SD over", "Runs × reps", "Paper F2")
+    header = ("Factor", "Setting", "Method", "F2", "SD over", "Runs × reps", "LoRA scale", "Paper F2")
     body = []
     for r in rows:
         if r["kind"] == "reference":
-            body.append((r["factor"], "—", "—", num(r["f2_mean"]), "—", "—", "—"))
+            body.append((r["factor"], "—", "—", num(r["f2_mean"]), "—", "—", "—", "—"))
             continue
+        scale = DASH if missing(r.get("lora_scale")) else f"{r['lora_scale']:.3g}"
         body.append((
-            r["factor"], str(r["setting"]), paper.display_name(r["method"]), pm(r["f2_mean"], r["f2_sd"]),
-            r["sd_over"], f"{r['n_runs']} × {r['n_repetitions']}", pm(r.get("paper_f2"), r.get("paper_f2_sd")),
+            r["factor"], str(r["setting"]), r.get("name") or paper.display_name(r["method"]),
+            pm(r["f2_mean"], r["f2_sd"]), r["sd_over"], f"{r['n_runs']} × {r['n_repetitions']}", scale,
+            pm(r.get("paper_f2"), r.get("paper_f2_sd")),
         ))  # fmt: skip
-    return markdown_table(header, body)
+    text = markdown_table(header, body)
+    if {r.get("group") for r in rows} & {"rank", "alpha"}:
+        text += "\n" + _lora_scale_note(rows) + "\n"
+    return text
 
 
-def event_table(evaluations: Evaluations, labels: Sequence[str]) -> list[dict]:
+def _lora_scale_note(rows: Sequence[dict]) -> str:
+    """What the LoRA scale column means, and whether the rank rows held it fixed (docs/method.md §14 D7.1)."""
+    rank = {r["lora_scale"] for r in rows if r.get("group") == "rank" and not missing(r.get("lora_scale"))}
+    if len(rank) == 1:
+        held = (f"The rank rows keep one scale ({next(iter(rank)):.3g}) at every r; under the ratio reading it "
+                "would change with r (α/8 = 0.0625, α/16 = 0.0312, α/32 = 0.0156 for α = 0.5), so a ratio-reading "
+                "rank ablation changes the step size together with the rank.")
+    elif rank:
+        held = ("The rank rows' scale changes with r (the ratio reading): they vary the step size together with "
+                "the rank.")
+    else:
+        held = "Under the ratio reading the scale changes with r, so a rank ablation would change the step size too."
+    return ("LoRA scale: the factor in front of B·A. The paper's \"r = 32, α = 0.5\" reads as an absolute scale "
+            "0.5 (`alpha_mode: absolute`, gaft's default) or as Hu et al.'s α/r = 0.0156 (`alpha_mode: ratio`, the "
+            f"\"LoRA α reading\" rows). {held} See docs/method.md §14 D7.1.")
+
+
+def event_table(evaluations: Evaluations, labels: Sequence[str],
+                backbones: Mapping[str, str] | None = None) -> list[dict]:
     """Rows of the event-level table: event recall, lead and false alarms per 1,000 frames (mean ± SD of run means).
 
     An entry whose run directories hold no event-level values (features without sequences, or results
@@ -334,7 +396,7 @@ def event_table(evaluations: Evaluations, labels: Sequence[str]) -> list[dict]:
             {
                 "kind": "method",
                 "method": label,
-                "name": paper.display_name(label),
+                "name": entry_name(label, backbones),
                 **{f"{m}_{k}": s[m][k] for m in metrics for k in ("mean", "sd")},
                 "sd_over": s["event_recall"]["sd_over"],
                 "n_runs": s["event_recall"]["n_runs"],
@@ -370,6 +432,7 @@ def paired_table(
     seed: int,
     notes: list[str],
     progress: Callable[[], None] | None = None,
+    backbones: Mapping[str, str] | None = None,
 ) -> list[dict]:
     """Paired ΔF2 of ``reference`` vs every other entry of ``labels``, with hierarchical-bootstrap intervals."""
     rows: list[dict[str, Any]] = []
@@ -380,7 +443,7 @@ def paired_table(
         row: dict[str, Any] = {
             "a": reference,
             "b": other,
-            "name_b": paper.display_name(other),
+            "name_b": entry_name(other, backbones),
             "level": CI_LEVEL,
             "draws": draws,
             "seed": seed,
@@ -409,8 +472,9 @@ def paired_table(
     return rows
 
 
-def paired_markdown(rows: Sequence[dict], reference: str) -> str:
-    header = (f"{paper.display_name(reference)} vs", "ΔF2 [95% CI]", "Runs", "Paired evaluations", "Paper ΔF2 [95% CI]")
+def paired_markdown(rows: Sequence[dict], reference: str, backbones: Mapping[str, str] | None = None) -> str:
+    header = (f"{entry_name(reference, backbones)} vs", "ΔF2 [95% CI]", "Runs", "Paired evaluations",
+              "Paper ΔF2 [95% CI]")
     body = []
     for r in rows:
         ours = interval(r.get("delta_f2"), r.get("low"), r.get("high")) if r["status"] == "ok" else "not paired"

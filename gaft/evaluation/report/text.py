@@ -1,18 +1,20 @@
 """The text of report.md (docs/method.md §11).
 
-How the numbers were made, the tables, Figure 2, notes, run directories.
+Whether the paper's columns are comparable (first lines), how the numbers were made, the tables, Figure 2,
+the Stage 1 evidence, notes, run directories.
 """
 
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
 from gaft.evaluation import paper
 from gaft.evaluation.evaluations import NO_RUN, Evaluations
 from gaft.evaluation.report.cells import markdown_table
-from gaft.evaluation.report.tables import CI_LEVEL
+from gaft.evaluation.report.tables import CI_LEVEL, entry_name
 from gaft.evaluation.runs import references
 from gaft.evaluation.stats import run_and_method_stats
 
@@ -51,6 +53,37 @@ def checked_references(evaluations: Evaluations, notes: list[str]) -> dict[str, 
     return refs
 
 
+def comparability(backbones: Mapping[str, str] | None) -> list[str]:
+    """The report's first lines when a backbone is not DINOv2 with its weights: the paper's columns do not compare."""
+    others = sorted({text for text in (backbones or {}).values() if text != paper.DINOV2})
+    if not others:
+        return []
+    return [
+        "> **The paper's columns are not comparable with these numbers.** These evaluations use "
+        f"{' and '.join(others)} as the backbone, not DINOv2 ViT-S/14 with its released weights; the paper's "
+        "figures beside ours show the layout of its tables, not a target. The Stage 1 evidence (below) says "
+        "whether geometry anchoring happened.",
+        "",
+    ]
+
+
+def stage1_text(table: str, figures: Sequence[tuple[str, str]]) -> list[str]:
+    """The Stage 1 evidence section: the table, what it measures, and one figure per Stage 1 entry."""
+    lines = ["## Stage 1 evidence: did the rollout move onto M*?", "", table]
+    lines.append(
+        "On the held-out traversal sequences of each Stage 1 run (validation split, whole sequences), with the "
+        "adapter Stage 2 uses: L_geo (Eq. 4) and r(R, M*), the Pearson correlation of the rollout R and the prior "
+        "M* over valid-depth pixels (mean over frames with a usable prior), with the adapters off (frozen) and on "
+        "(adapted), and L_KL (Eq. 5) of the adapted CLS token. Geometry anchoring happened where L_geo falls and r "
+        "rises from frozen to adapted at a small L_KL; this holds even where LOSO cannot show it (a tiny random "
+        "ViT). Held-out frames: with a usable prior / all."
+    )
+    lines.append("")
+    for caption, file in figures:
+        lines += [f"![Stage 1 evidence: {caption}]({file})", "", f"RGB | M* | R frozen | R adapted: {caption}.", ""]
+    return lines
+
+
 def report_markdown(
     evaluations: Evaluations,
     tables: dict[str, str],
@@ -61,11 +94,16 @@ def report_markdown(
     protocol: str,
     summary_notes: list[str],
     report_notes: list[str],
+    backbones: Mapping[str, str] | None = None,
+    stage1_figures: Sequence[tuple[str, str]] = (),
 ) -> str:
-    """report.md: method, references, the tables' Markdown (``tables``), Figure 2, notes and run directories."""
+    """report.md: comparability, method, references, the tables' Markdown (``tables``), Figure 2, Stage 1
+    evidence (``tables["stage1"]`` and ``stage1_figures``, (caption, file) pairs), notes and run directories.
+    """
     infos = evaluations.entries()
     f2 = run_and_method_stats(evaluations, "f2")[1]
     lines = ["# GAFT study report", ""]
+    lines += comparability(backbones)
     lines.append(
         f"Built from {len(evaluations.runs)} run directories ({len(evaluations)} evaluations). Protocol: {protocol}."
     )
@@ -76,7 +114,7 @@ def report_markdown(
         "as the frozen backbone: mean ± SD over repetitions). Paired ΔF2 match evaluations on (run, repetition, "
         f"direction); intervals are {CI_LEVEL:.0%} percentile intervals of a hierarchical bootstrap (runs, then "
         f"each run's paired evaluations, resampled with replacement) with {draws} draws, seed {seed}, "
-        f"reference method {paper.display_name(reference)} (`{reference}`)."
+        f"reference method {entry_name(reference, backbones)} (`{reference}`)."
     )
     lines.append("")
     pi = refs["prevalence"]
@@ -124,10 +162,12 @@ def report_markdown(
         "Left: a faint point is one repetition (mean over directions); a coloured circle and bar, one run's mean ± "
         "SD over repetitions; a black square and bar, the mean ± SD of run means (diamond: a method without "
         "runs, mean ± SD over its repetitions). Dashed: stratified random; dotted: always hazard. Right: paired "
-        f"ΔF2 of {paper.display_name(reference)} vs each method with {CI_LEVEL:.0%} intervals; hollow grey: the "
+        f"ΔF2 of {entry_name(reference, backbones)} vs each method with {CI_LEVEL:.0%} intervals; hollow grey: the "
         "paper's."
     )
     lines.append("")
+    if "stage1" in tables:
+        lines += stage1_text(tables["stage1"], stage1_figures)
     if summary_notes or report_notes:
         lines += ["## Notes", ""]
         lines += [f"- {n}" for n in summary_notes]

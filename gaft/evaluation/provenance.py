@@ -1,0 +1,92 @@
+"""What an evaluation was made from: its backbone, its adapter and the Stage 1 run behind it (docs/method.md §11).
+
+A report names the backbone honestly (a frozen *tiny random* ViT is not "Frozen DINOv2") and shows the
+scale of a LoRA update (α or α/r, docs/method.md §14 D7.1), so it reads the records that the evaluations
+point to: ``summary.json``'s ``backbone`` (name and sha256 of the values), the adapter file's JSON record
+(``adapter_file``: backbone weights or ``null`` for a random init, the adapter's ``r``, ``alpha`` and
+``alpha_mode``) and the Stage 1 evidence file (:mod:`gaft.evaluation.stage1_evidence`). A random
+initialisation is known from an adapter or evidence record of the same backbone values (sha256), so a
+frozen evaluation of the same random ViT is recognised too.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from gaft.evaluation.evaluations import RunInfo
+from gaft.evaluation.paper import DINOV2
+
+
+@dataclass(frozen=True)
+class Backbone:
+    """The backbone of an evaluation as a report names it."""
+
+    name: str | None  # preset (``dinov2_vits14``, ``tiny``), None where the summary does not say
+    random_init: bool | None  # None: not known
+
+    @property
+    def is_dinov2(self) -> bool:
+        """DINOv2 with its weights: what the paper's columns were measured on (an unknown name counts as DINOv2)."""
+        return (self.name is None or self.name.startswith("dinov2")) and not self.random_init
+
+    @property
+    def text(self) -> str:
+        """``DINOv2``, or what it is instead: ``tiny ViT, random init``, ``dinov2_vits14 ViT, random init``."""
+        if self.is_dinov2:
+            return DINOV2
+        return f"{self.name} ViT" + (", random init" if self.random_init else "")
+
+
+def adapter_record(info: RunInfo) -> dict[str, Any] | None:
+    """The JSON record of the adapter file an evaluation read (``summary.json`` ``adapter_file``), or None."""
+    from gaft.adapters.io import read_adapter_record
+
+    file = info.summary.get("adapter_file")
+    if not file:
+        return None
+    path = Path(file)
+    try:
+        return read_adapter_record(path) if path.is_file() else None
+    except (OSError, ValueError):
+        return None
+
+
+def lora_scale(record: Mapping[str, Any] | None) -> float | None:
+    """The factor in front of B A of a LoRA adapter record (α, or α / r under ``alpha_mode: ratio``), else None."""
+    adapter = (record or {}).get("adapter") or {}
+    args = adapter.get("init_args") or {}
+    if "alpha" not in args or "r" not in args:
+        return None
+    alpha, r = float(args["alpha"]), int(args["r"])
+    return alpha / r if args.get("alpha_mode", "absolute") == "ratio" else alpha
+
+
+def _summary_backbone(info: RunInfo) -> tuple[str | None, str | None]:
+    backbone = info.summary.get("backbone")
+    if isinstance(backbone, Mapping):
+        return backbone.get("name"), backbone.get("weights_sha256")
+    return (backbone if isinstance(backbone, str) else None), None
+
+
+def backbones(infos: Iterable[RunInfo], records: Iterable[Mapping[str, Any]] = ()) -> dict[str, Backbone]:
+    """The backbone of every entry (label → :class:`Backbone`), from summaries, adapter and evidence records.
+
+    ``records`` are further records with a ``backbone`` ({name, weights, weights_sha256}), e.g. Stage 1
+    evidence. Where an entry's run directories disagree, the first one's backbone is shown.
+    """
+    infos = list(infos)
+    weights: dict[str, bool] = {}  # sha256 of the values → random init
+    for record in [*(r for r in (adapter_record(i) for i in infos) if r), *records]:
+        b = record.get("backbone") or {}
+        if b.get("weights_sha256"):
+            weights[b["weights_sha256"]] = b.get("weights") is None
+    out: dict[str, Backbone] = {}
+    for info in infos:
+        if info.label in out:
+            continue
+        name, sha = _summary_backbone(info)
+        out[info.label] = Backbone(name, weights.get(sha) if sha else None)
+    return out
