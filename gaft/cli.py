@@ -21,7 +21,7 @@ def lightning_cli(args: Sequence[str] | None = None, run: bool = True):
 
 
 def _overview() -> str:
-    from gaft import __version__
+    from gaft.version import __version__
     from gaft.commands import discover
 
     lines = [f"gaft {__version__}: Geo-Anchored Fine-Tuning", "", "usage: gaft COMMAND [options]", ""]
@@ -48,7 +48,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(_overview())
         return 0
     if argv[0] in ("-V", "--version"):
-        from gaft import __version__
+        from gaft.version import __version__
 
         print(__version__)
         return 0

@@ -366,3 +366,12 @@ def test_loading_a_bundle_imports_neither_lightning_nor_the_training_code(setup)
 def test_detector_module_is_a_plain_module_of_the_network(setup):
     detector = HazardDetector.load(setup["bundle"])
     assert isinstance(detector.torch_module, DetectorModule) and detector.torch_module.network is detector.network
+
+
+def test_the_package_exposes_the_detector():
+    import gaft
+    from gaft.deploy import HazardDetector
+
+    assert gaft.HazardDetector is HazardDetector and "HazardDetector" in gaft.__all__
+    with pytest.raises(AttributeError, match="no attribute 'Nothing'"):
+        gaft.Nothing  # noqa: B018

@@ -13,12 +13,13 @@ PACKAGE = Path(__file__).resolve().parents[1] / "gaft"
 
 # (layer, module prefixes); a module belongs to the most specific prefix
 LAYERS = [
-    (1, ("gaft", "gaft.registry", "gaft.io", "gaft.records", "gaft.camera", "gaft.backbone")),
+    (1, ("gaft.version", "gaft.errors", "gaft.registry", "gaft.io", "gaft.records", "gaft.camera", "gaft.backbone")),
     (2, ("gaft.adapters", "gaft.priors", "gaft.heads")),
     (3, ("gaft.data", "gaft.evaluation", "gaft.deploy")),
     (4, ("gaft.modules",)),
     (5, ("gaft.pipelines",)),
-    (6, ("gaft.cli", "gaft.commands", "gaft.__main__", "gaft.demo")),
+    # the package itself is the public face (``from gaft import HazardDetector``): nothing inside imports it
+    (6, ("gaft", "gaft.cli", "gaft.commands", "gaft.__main__", "gaft.demo")),
 ]
 
 
@@ -132,3 +133,4 @@ def test_the_walk_sees_imports():
     assert "gaft.evaluation.protocol" in GRAPH["gaft.pipelines.hazard"]
     assert "gaft.io" in GRAPH["gaft.evaluation.protocol"]
     assert layer_of("gaft.backbone.vit") == 1 and layer_of("gaft.pipelines.study") == 5
+    assert layer_of("gaft") == 6 and layer_of("gaft.version") == 1

@@ -22,7 +22,7 @@ from typing import Any
 
 import torch
 
-from gaft import __version__
+from gaft.version import __version__
 from gaft.adapters.io import backbone_record, load_adapter
 from gaft.adapters.lora import LoRAAdapter
 from gaft.backbone import BackboneConfig

@@ -19,7 +19,7 @@ from typing import Any
 
 import lightning.pytorch as pl
 
-from gaft import __version__
+from gaft.version import __version__
 from gaft.adapters.io import backbone_record
 from gaft.deploy.probe_file import save_probe
 from gaft.deploy.provenance import adapter_provenance, now
