@@ -15,7 +15,7 @@ $(PY):
 # torch first, pinned, so that the project's requirement is already met by the CPU build.
 $(STAMP): $(PY) pyproject.toml
 	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e '.[dev,ros,deploy]'
+	$(PY) -m pip install --quiet -e '.[dev,ros,deploy,cluster]'
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -155,3 +155,111 @@ def test_a_fit_in_which_every_prior_failed_exits_with_the_reasons_and_writes_no_
     assert "every training frame was left out of L_geo (reasons: no_valid_depth: 4)" in err
     assert "gaft data check" in err and "Traceback" not in err
     assert not list(runs.rglob("*.adapter.safetensors"))
+
+
+# multi-node Stage 1: ranks from SLURM's environment, the adapter from global rank 0 ------------------
+
+
+def _slurm_env(ntasks: int, per_node: int, proc: int, **more: str) -> dict[str, str]:
+    """What ``srun`` gives each task of ``--nodes N --ntasks-per-node per_node``."""
+    return {"SLURM_NTASKS": str(ntasks), "SLURM_NTASKS_PER_NODE": str(per_node),
+            "SLURM_NNODES": str(ntasks // per_node), "SLURM_PROCID": str(proc), "SLURM_LOCALID": str(proc % per_node),
+            "SLURM_NODEID": str(proc // per_node),
+            "SLURM_JOB_ID": "4242", "SLURM_JOB_NAME": "gaft-fit", **more}
+
+
+def test_slurm_environment_is_detected_and_gives_the_ranks(monkeypatch):
+    from lightning.fabric.plugins.environments import SLURMEnvironment
+    from lightning.fabric.utilities.rank_zero import rank_zero_only
+    from lightning_utilities.core.rank_zero import rank_zero_only as utils_rank_zero_only
+
+    for key, value in _slurm_env(4, 2, 3, SLURM_NODELIST="node[07-08]").items():
+        monkeypatch.setenv(key, value)
+    for key in ("MASTER_ADDR", "MASTER_PORT"):  # SLURMEnvironment sets them: undone with the rest
+        monkeypatch.setenv(key, "")
+        monkeypatch.delenv(key)
+    ranks = rank_zero_only.rank, utils_rank_zero_only.rank
+    try:
+        # the Trainer of `srun gaft fit ... --trainer.num_nodes 2 --trainer.devices 2 --trainer.strategy ddp`,
+        # as task 3 builds it (nothing is launched: processes come from srun)
+        cli = lightning_cli(["--config", str(CONFIGS / "demo.yaml"), "--data.root", "DIR",
+                             "--trainer.num_nodes", "2", "--trainer.devices", "2", "--trainer.strategy", "ddp"],
+                            run=False)
+        trainer = cli.trainer
+        environment = trainer.strategy.cluster_environment
+        assert isinstance(environment, SLURMEnvironment) and environment.creates_processes_externally
+        assert (trainer.world_size, trainer.global_rank, trainer.local_rank, trainer.node_rank) == (4, 3, 1, 1)
+        assert trainer.num_nodes == 2 and not trainer.is_global_zero
+        assert (environment.main_address, environment.main_port) == ("node07", 15000 + 4242)
+    finally:
+        rank_zero_only.rank, utils_rank_zero_only.rank = ranks
+
+
+_COUNTING_FIT = """
+import json, os, sys
+from gaft.modules.stage1 import GeoAnchoredAdaptation
+
+export = GeoAnchoredAdaptation.export_adapter
+
+def counted(self, path, **facts):
+    with open(os.environ["EXPORT_LOG"], "a") as handle:
+        handle.write(json.dumps({"rank": self.global_rank, "file": os.path.basename(path)}) + "\\n")
+    return export(self, path, **facts)
+
+GeoAnchoredAdaptation.export_adapter = counted
+from gaft.cli import main
+
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def test_two_nodes_through_slurm_ranks_write_the_adapter_once_and_match_one_process(traversal, tmp_path):
+    import socket
+
+    from safetensors.torch import load_file
+
+    overlay = tmp_path / "overlay.yaml"
+    overlay.write_text(yaml.safe_dump({
+        "trainer": {"max_steps": 4, "log_every_n_steps": 1, "enable_progress_bar": False,
+                    "enable_model_summary": False, "num_sanity_val_steps": 0,
+                    "callbacks": [{"class_path": "gaft.modules.callbacks.AdapterCheckpoint",
+                                   "init_args": {"monitor": "val/loss", "mode": "min", "save_top_k": 1,
+                                                 "save_last": True, "filename": "best"}}],
+                    "logger": {"class_path": "lightning.pytorch.loggers.CSVLogger",
+                               "init_args": {"save_dir": str(tmp_path / "logs")}}},
+        "model": {"init_args": {"preview_every_n_steps": 0}},
+        "data": {"init_args": {"root": str(traversal), "num_workers": 0, "val_frac": 0.2}},
+    }))
+    script = tmp_path / "fit.py"
+    script.write_text(_COUNTING_FIT)
+    base = [sys.executable, str(script), "fit", "--config", str(CONFIGS / "demo.yaml"), "--config", str(overlay)]
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = str(probe.getsockname()[1])
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    # one task per "node", as `srun --nodes 2 --ntasks-per-node 1` starts them: gloo over the loopback
+    nodes = [subprocess.Popen([*base, "--data.batch_size", "2", "--trainer.num_nodes", "2", "--trainer.devices", "1",
+                               "--trainer.strategy", "ddp", "--trainer.logger.init_args.name", "nodes"],
+                              cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                              env={**env, **_slurm_env(2, 1, rank, MASTER_ADDR="127.0.0.1", MASTER_PORT=port),
+                                   "EXPORT_LOG": str(tmp_path / "nodes.jsonl")})
+             for rank in (0, 1)]
+    outputs = [node.communicate(timeout=300)[0] for node in nodes]
+    assert [node.returncode for node in nodes] == [0, 0], outputs[0][-3000:] + outputs[1][-3000:]
+    one = subprocess.run([*base, "--data.batch_size", "4", "--trainer.logger.init_args.name", "one"], cwd=tmp_path,
+                         env={**env, "EXPORT_LOG": str(tmp_path / "one.jsonl")}, capture_output=True, text=True,
+                         timeout=300)
+    assert one.returncode == 0, one.stdout[-3000:] + one.stderr[-3000:]
+
+    exports = {name: [json.loads(line) for line in (tmp_path / f"{name}.jsonl").read_text().splitlines()]
+               for name in ("nodes", "one")}
+    assert exports["nodes"] and {e["rank"] for e in exports["nodes"]} == {0}  # rank 1 wrote nothing
+    assert exports["nodes"] == exports["one"]  # each adapter file once, as one process writes them
+    two, single = (tmp_path / "logs" / name / "version_0" / "checkpoints" for name in ("nodes", "one"))
+    assert sorted(p.name for p in two.iterdir()) == sorted(p.name for p in single.iterdir())
+    got, want = load_file(str(two / "last.adapter.safetensors")), load_file(str(single / "last.adapter.safetensors"))
+    assert got.keys() == want.keys()
+    for key in want:
+        torch.testing.assert_close(got[key], want[key], rtol=1e-3, atol=1e-4)  # Adam amplifies ~1e-7 steps
+    assert _losses(two.parent / "metrics.csv") == pytest.approx(_losses(single.parent / "metrics.csv"), rel=1e-4,
+                                                                abs=1e-6)

@@ -14,15 +14,29 @@ into a mapping sets one entry of it, replacing that entry's value: ``--overrides
 Resumable: finished steps are skipped, a half-done Stage 1 fit resumes from its last checkpoint and a
 half-done evaluation from its first unfinished repetition. Interrupt it at any time and rerun the same
 command.
+
+Launchers (the files are the same whichever runs the steps):
+
+    gaft study --config S.yaml --parallel 2                   # 2 independent steps at once, one GPU each
+    gaft study --config S.yaml --launcher submitit --slurm.partition gpu --slurm.stage1.timeout_min 720
+    gaft study --config S.yaml --status                       # done / queued / running / failed, job, log
+
+``--launcher submitit`` (the optional extra ``cluster``) submits every step as a SLURM job, a Stage 2 job
+after its Stage 1 job (``afterok``), with the resources of the study file's ``slurm`` section
+(``--slurm.KEY`` for every job, ``--slurm.stage1.KEY`` for one kind); ``--slurm.cluster local`` runs the
+jobs as local processes. A rerun leaves queued and running jobs alone and resubmits failed ones.
 """
 
 from __future__ import annotations
 
 HELP = "run a study (methods × seeds × protocol): the missing Stage 1 fits and Stage 2 evaluations, then the report"
-RUN_FLAGS = ("config", "only", "max_steps", "no_report", "dry_run", "verbose")
+RUN_FLAGS = ("config", "only", "max_steps", "no_report", "dry_run", "verbose", "launcher", "parallel", "status",
+             "wait")
 
 
 def add_arguments(parser) -> None:
+    from typing import Literal
+
     from gaft.pipelines.study import add_study_arguments
 
     add_study_arguments(parser)
@@ -33,6 +47,16 @@ def add_arguments(parser) -> None:
     parser.add_argument("--dry_run", action="store_true",
                         help="list the steps, their state, configs and values; run nothing")
     parser.add_argument("--verbose", action="store_true", help="show each step's output here, not in OUT/logs")
+    parser.add_argument("--launcher", type=Literal["local", "submitit"], default="local",
+                        help="local: steps on the local machine; submitit: each step a job (SLURM, or --slurm.cluster "
+                             "local)")
+    parser.add_argument("--parallel", type=int, default=1,
+                        help="independent steps at once on one machine, each on its own GPU or share of the CPU "
+                             "threads (with --launcher submitit and the local cluster: jobs at once)")
+    parser.add_argument("--status", action="store_true",
+                        help="show each step: done / queued / running / failed / partial / todo, its job and log")
+    parser.add_argument("--wait", action="store_true",
+                        help="--launcher submitit on SLURM: wait for the jobs, then build the report")
 
 
 def _without_none(value):
@@ -49,7 +73,16 @@ def _source(configs) -> str:
 def run(cfg) -> int:
     import sys
 
-    from gaft.pipelines.study import StudyError, describe_plan, parse_study, run_study, select_methods
+    from gaft.pipelines.study import (
+        LocalPool,
+        StudyError,
+        SubmititLauncher,
+        describe_plan,
+        describe_status,
+        parse_study,
+        run_study,
+        select_methods,
+    )
 
     values = cfg.as_dict()
     raw = _without_none({k: v for k, v in values.items() if k not in RUN_FLAGS})
@@ -61,9 +94,20 @@ def run(cfg) -> int:
         if cfg.dry_run:
             print("\n".join(describe_plan(study)))
             return 0
+        if cfg.status:
+            print("\n".join(describe_status(study)))
+            return 0
         if cfg.max_steps is not None and cfg.max_steps < 0:
             raise StudyError("--max_steps must be >= 0")
-        outcome = run_study(study, max_steps=cfg.max_steps, verbose=cfg.verbose, report=not cfg.no_report)
+        if cfg.parallel < 1:
+            raise StudyError(f"--parallel must be >= 1, got {cfg.parallel}")
+        launcher = None
+        if cfg.launcher == "submitit":
+            launcher = SubmititLauncher(parallel=cfg.parallel, wait=cfg.wait)
+        elif cfg.parallel > 1:
+            launcher = LocalPool(cfg.parallel)
+        outcome = run_study(study, max_steps=cfg.max_steps, verbose=cfg.verbose, report=not cfg.no_report,
+                            launcher=launcher)
     except StudyError as err:
         print(f"gaft study: {err}", file=sys.stderr)
         return 2

@@ -11,7 +11,9 @@ process, then :func:`gaft.evaluation.report.build_report`.
 - :mod:`~gaft.pipelines.study.schema`: the study file (:class:`Study`, :class:`Method`, :class:`ReportSettings`);
 - :mod:`~gaft.pipelines.study.plan`: study → steps (pure);
 - :mod:`~gaft.pipelines.study.state`: done / partial / todo, ``study.json``, ``study_log.jsonl``;
-- :mod:`~gaft.pipelines.study.runner`: steps in child processes, then the report.
+- :mod:`~gaft.pipelines.study.runner`: steps in child processes, then the report;
+- :mod:`~gaft.pipelines.study.launch`: steps at once on one machine (:class:`LocalPool`), as submitit jobs
+  (:class:`SubmititLauncher`), and where each step stands (:func:`study_status`).
 
 Layout of the study folder ``OUT``::
 
@@ -22,12 +24,26 @@ Layout of the study folder ``OUT``::
     OUT/<entry>/run<seed>/             supervised: results.csv, summary.json
     OUT/cache/features/                feature cache shared by every Stage 2 step
     OUT/logs/<step>.log                output of each step, after its command line (unless run verbose)
-    OUT/study_log.jsonl                one line per step and attempt: ran / resumed / skipped / failed, seconds
+    OUT/study_log.jsonl                one line per step and attempt: ran / resumed / skipped / failed, seconds;
+                                       submitted (job id, folder, the jobs it waits for) with submitit
+    OUT/slurm/<job id>/                submitit's files of each job (sbatch script, pickles, job logs)
     OUT/report/                        Tables 1-3, paired ΔF2, Figure 2 of every finished evaluation
 """
 
+from gaft.pipelines.study.launch import LocalPool, StepStatus, SubmititLauncher, describe_status, study_status
 from gaft.pipelines.study.plan import ADAPTER_FILE, Step, plan_study
-from gaft.pipelines.study.runner import StepRecord, StudyOutcome, describe_plan, execute, run_step, run_study
+from gaft.pipelines.study.runner import (
+    Launcher,
+    Pin,
+    StepRecord,
+    StudyOutcome,
+    StudyRun,
+    describe_plan,
+    execute,
+    run_sequential,
+    run_step,
+    run_study,
+)
 from gaft.pipelines.study.schema import (
     KINDS,
     STEP_KINDS,
@@ -47,27 +63,36 @@ __all__ = [
     "ADAPTER_FILE",
     "DONE",
     "KINDS",
+    "Launcher",
+    "LocalPool",
     "PARTIAL",
+    "Pin",
     "STEP_KINDS",
     "TODO",
     "Method",
     "ReportSettings",
     "Step",
     "StepRecord",
+    "StepStatus",
     "Study",
     "StudyError",
     "StudyOutcome",
+    "StudyRun",
+    "SubmititLauncher",
     "add_study_arguments",
     "describe_plan",
+    "describe_status",
     "execute",
     "load_study",
     "missing_files",
     "parse_study",
     "plan_study",
     "read_log",
+    "run_sequential",
     "run_step",
     "run_study",
     "select_methods",
     "step_state",
     "step_to_run",
+    "study_status",
 ]

@@ -2,6 +2,10 @@
 
 Every step writes to a fixed folder of the study (``OUT/<entry>/run<seed>/{stage1,loso}``), so whether it
 is finished is a file check (:mod:`gaft.pipelines.study.state`) and a rerun finds its partial output.
+
+The steps form a dependency graph (:attr:`Step.after`): a Stage 2 step of a GAFT entry needs the adapter of
+its Stage 1 fit (its own, or that of the entry its ``stage1_of`` names); frozen and supervised steps need
+nothing. A launcher may run any steps whose ``after`` are done at the same time.
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ class Step:
     values: Mapping[str, Any]  # without the resume value a half-done fit gets
     repetitions: int  # what a finished evaluation holds (unused by Stage 1)
     adapter: Path | None = None  # Stage 1: the adapter it produces; probe of gaft: the adapter it reads
+    after: tuple[str, ...] = ()  # ids of the steps that must be done first (a probe: the Stage 1 of its adapter)
 
     @property
     def command(self) -> str:
@@ -74,7 +79,7 @@ def _stage1_dir(study: Study, entry_id: str, seed: int) -> Path:
     return study.out / entry_id / f"run{seed}" / "stage1"
 
 
-def _probe_step(study: Study, m: Method, seed: int | None, adapter: Path | None) -> Step:
+def _probe_step(study: Study, m: Method, seed: int | None, adapter: Path | None, after: tuple[str, ...] = ()) -> Step:
     base = study.out / m.id if seed is None else study.out / m.id / f"run{seed}"
     out = base / "loso"
     model: dict[str, Any] = {**_backbone(study), "method": m.name, "out_dir": str(out),
@@ -88,7 +93,7 @@ def _probe_step(study: Study, m: Method, seed: int | None, adapter: Path | None)
     own = {"data": {"root": study.hazard}, "model": model, "trainer": {"default_root_dir": str(out)}}
     values = merge(own, study.overrides.get("probe", {}), m.probe_overrides)
     step_id = f"{m.id}/loso" if seed is None else f"{m.id}/run{seed}/loso"
-    return Step(step_id, "probe", m, seed, out, (str(m.probe),), values, study.repetitions, adapter)
+    return Step(step_id, "probe", m, seed, out, (str(m.probe),), values, study.repetitions, adapter, after)
 
 
 def _stage1_step(study: Study, m: Method, seed: int) -> Step:
@@ -130,10 +135,10 @@ def plan_study(study: Study) -> list[Step]:
                 steps.append(_supervised_step(study, m, seed))
             elif m.stage1_of is None:
                 stage1 = _stage1_step(study, m, seed)
-                steps += [stage1, _probe_step(study, m, seed, stage1.adapter)]
+                steps += [stage1, _probe_step(study, m, seed, stage1.adapter, (stage1.id,))]
             else:
                 adapter = _stage1_dir(study, m.stage1_of, seed) / ADAPTER_FILE
-                steps.append(_probe_step(study, m, seed, adapter))
+                steps.append(_probe_step(study, m, seed, adapter, (f"{m.stage1_of}/run{seed}/stage1",)))
     missing = [(m.id, s) for m in study.methods if m.stage1_of
                for s in (m.seeds or study.seeds) if s not in (study.method(m.stage1_of).seeds or study.seeds)]
     if missing:

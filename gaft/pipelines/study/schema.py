@@ -13,6 +13,11 @@ Top-level keys::
       stage1: {data: {num_workers: 2}, trainer: {max_epochs: 2}}       # gaft fit
       probe: {model: {protocol: {tensorboard: false}}}                 # gaft test (Stage 2)
       supervised: {protocol: {tensorboard: false}}                     # gaft supervised
+    slurm:                          # resources of the jobs of ``gaft study --launcher submitit`` (optional)
+      partition: gpu                # common values; each step kind may override them
+      timeout_min: 240
+      stage1: {timeout_min: 720, cpus_per_task: 8, mem_gb: 32}
+      probe: {timeout_min: 60}
     methods: [...]                  # the entries, below
 
 ``protocol`` holds :class:`~gaft.evaluation.protocol.ProtocolConfig` fields, whose defaults apply to what it
@@ -35,6 +40,11 @@ Each entry of ``methods`` is one method (or one method under an ablation setting
     group: rank                     # with setting: a Table 3 row (frozen, gaft)
     setting: "8"
     seeds: [0, 1]                   # default: the study's
+
+``slurm`` holds what each job of a step kind asks for (:data:`SLURM_KEYS`): the common values, then those of
+``stage1``, ``probe`` or ``supervised`` over them, then the defaults (:data:`SLURM_DEFAULTS`) for what neither
+gives; ``cluster`` picks submitit's executor (``slurm``, or ``local``: jobs as local processes;
+default: SLURM where ``srun`` exists). These settings do not bind the study folder: a rerun may change them.
 
 Overrides are nested mappings of the step's own config keys (``model: {backbone: {img_size: 42}}``); plain
 keys merge into ``class_path``/``init_args`` groups as they do on the command line, and a dotted key is a
@@ -63,7 +73,26 @@ STEP_KINDS = ("stage1", "probe", "supervised")
 SHARED_PROTOCOL_KEYS = ("repetitions", "seed", "folds")
 RESERVED_IDS = ("cache", "logs", "report")
 
-_TOP_KEYS = {"name", "out", "data", "backbone", "seeds", "protocol", "report", "overrides", "methods"}
+_TOP_KEYS = {"name", "out", "data", "backbone", "seeds", "protocol", "report", "overrides", "slurm", "methods"}
+# what a job asks the scheduler for: key → (expected type, meaning); the first six are submitit's own names
+SLURM_KEYS: dict[str, tuple[type | tuple[type, ...], str]] = {
+    "timeout_min": (int, "time limit of a job, minutes"),
+    "gpus_per_node": (int, "GPUs of a job on each node"),
+    "cpus_per_task": (int, "CPU cores of each task (torch threads of the step)"),
+    "mem_gb": ((int, float), "memory of a job on each node, GB"),
+    "nodes": (int, "nodes of a job (multi-node Stage 1: with trainer.num_nodes)"),
+    "tasks_per_node": (int, "tasks (processes) of a job on each node: one per GPU for DDP"),
+    "partition": (str, "SLURM partition"),
+    "account": (str, "SLURM account"),
+    "qos": (str, "SLURM quality of service"),
+    "constraint": (str, "SLURM node features (--constraint)"),
+    "exclude": (str, "SLURM nodes to leave out"),
+    "array_parallelism": (int, "jobs of one array that run at once"),
+    "setup": (list, "shell lines run before the step (module load ..., source venv)"),
+    "additional_parameters": (dict, "more sbatch options, by name ({mail-type: END})"),
+}
+SLURM_DEFAULTS = {"timeout_min": 240, "gpus_per_node": 1}
+SLURM_CLUSTERS = ("slurm", "local")
 _ENTRY_KEYS = {"name", "id", "kind", "stage1", "stage1_of", "stage1_overrides", "probe", "probe_overrides",
                "config", "overrides", "group", "setting", "seeds"}
 _ENTRY_NEEDS = {"frozen": ("probe",), "gaft": ("probe",), "supervised": ("config",)}
@@ -160,6 +189,8 @@ class Study:
     methods: tuple[Method, ...]
     overrides: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)  # step kind → values
     source: str = "<study>"
+    slurm: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)  # step kind → job resources
+    cluster: str | None = None  # submitit's executor: slurm | local (None: SLURM where srun exists)
 
     @property
     def repetitions(self) -> int:
@@ -173,6 +204,11 @@ class Study:
             "backbone": {"name": self.backbone_name, "weights": self.backbone_weights},
             "protocol": dict(self.protocol),
         }
+
+    def resources(self, kind: str) -> dict[str, Any]:
+        """What a job of a step kind (stage1, probe, supervised) asks for: :data:`SLURM_DEFAULTS` under the
+        study's ``slurm`` values."""
+        return {**SLURM_DEFAULTS, **self.slurm.get(kind, {})}
 
     def method(self, entry_id: str) -> Method:
         for m in self.methods:
@@ -249,6 +285,35 @@ def _protocol(value: Any, source: str) -> dict[str, Any]:
     except (ProtocolError, TypeError) as err:
         raise StudyError(f"{source}: protocol: {err}") from err
     return protocol
+
+
+def _resources(value: Any, where: str) -> dict[str, Any]:
+    given = _mapping(value, where, set(SLURM_KEYS))
+    for key, item in given.items():
+        kind, meaning = SLURM_KEYS[key]
+        if kind is int or kind == (int, float):
+            low = 0 if key == "gpus_per_node" else 1
+            ok = not isinstance(item, bool) and isinstance(item, kind) and item >= low
+            what = f"{'an integer' if kind is int else 'a number'} >= {low}"
+        elif kind is list:
+            ok, what = isinstance(item, list) and all(isinstance(line, str) for line in item), "a list of shell lines"
+        else:
+            ok, what = isinstance(item, kind), "text" if kind is str else "a mapping of sbatch options"
+        if not ok:
+            raise StudyError(f"{where}.{key}: expected {what} ({meaning}), got {item!r}")
+    return given
+
+
+def _slurm(value: Any, source: str) -> tuple[dict[str, dict[str, Any]], str | None]:
+    """The ``slurm`` section: per step kind, the common values with the kind's own over them; the cluster."""
+    where = f"{source}: slurm"
+    raw = nest(_mapping(value, where, set(SLURM_KEYS) | set(STEP_KINDS) | {"cluster"}))
+    cluster = raw.pop("cluster", None)
+    if cluster is not None and cluster not in SLURM_CLUSTERS:
+        raise StudyError(f"{where}.cluster: expected one of {', '.join(SLURM_CLUSTERS)}, got {cluster!r}")
+    common = _resources({k: v for k, v in raw.items() if k not in STEP_KINDS}, where)
+    per_kind = {kind: merge(common, _resources(raw.get(kind), f"{where}.{kind}")) for kind in STEP_KINDS}
+    return per_kind, cluster
 
 
 def _entry_id(name: str, group: str | None, setting: str | None) -> str:
@@ -336,6 +401,7 @@ def parse_study(raw: Any, source: str = "<study>", overrides: Mapping[str, Any] 
                                  "entry with its own stage1")
     if any(m.kind == "gaft" for m in methods) and not data.get("traversal"):
         raise StudyError(f"{source}: data.traversal (the Stage 1 RGB-D set) is required by gaft entries")
+    slurm, cluster = _slurm(raw.get("slurm"), source)
     defaults = ReportSettings()
     rep = ReportSettings(
         reference=str(report.get("reference", defaults.reference)),
@@ -355,6 +421,8 @@ def parse_study(raw: Any, source: str = "<study>", overrides: Mapping[str, Any] 
         methods=methods,
         overrides={kind: _values(step_overrides.get(kind), f"{source}: overrides.{kind}") for kind in STEP_KINDS},
         source=source,
+        slurm=slurm,
+        cluster=cluster,
     )
 
 
@@ -398,6 +466,17 @@ def add_study_arguments(parser) -> None:
     for kind, command in zip(STEP_KINDS, ("gaft fit", "gaft test", "gaft supervised"), strict=True):
         parser.add_argument(f"--overrides.{kind}", type=dict[str, AnyValue], default={},
                             help=f"values over the configs of every {kind} step ({command})")
+    parser.add_argument("--slurm.cluster", type=str | None, default=None,
+                        help="executor of --launcher submitit: slurm or local (default: slurm where srun exists)")
+    flag_types = {list: list[str], dict: dict[str, AnyValue], (int, float): float}
+    for key, (kind, meaning) in SLURM_KEYS.items():
+        default = f" (default: {SLURM_DEFAULTS[key]})" if key in SLURM_DEFAULTS else ""
+        parser.add_argument(f"--slurm.{key}", type=flag_types.get(kind, kind) | None, default=None,
+                            help=f"every job: {meaning}{default}")
+    for kind in STEP_KINDS:
+        parser.add_argument(f"--slurm.{kind}", type=dict[str, AnyValue], default={},
+                            help=f"job resources of the {kind} steps over the common ones "
+                                 f"(--slurm.{kind}.timeout_min 60)")
     parser.add_argument("--methods", type=list[dict[str, AnyValue]] | None, default=None,
                         help="the entries (see the study file format in gaft.pipelines.study.schema)")
 
