@@ -172,7 +172,7 @@ def test_ablation_entries_and_reuse_of_stage1(tmp_path):
         (lambda r: r["methods"][1].update(stage1_of="frozen_rollout"), "needs either 'stage1'"),
         (lambda r: r["data"].pop("traversal"), "data.traversal"),
         (lambda r: r["protocol"].update(colour=1), "protocol: unknown protocol key(s) ['colour']"),
-        (lambda r: r["protocol"].update(beta=-1.0), "protocol.beta must be positive"),
+        (lambda r: r["protocol"].update(beta=-1.0), "protocol.beta must be a positive number"),
         (lambda r: r["overrides"].update(fit={}), "overrides: unknown key(s) fit"),
         (lambda r: r["methods"][1].update(stage1_overrides=["--trainer.max_epochs", 1]),
          "methods[1].stage1_overrides: expected a mapping, got list"),
