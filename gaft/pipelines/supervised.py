@@ -1,4 +1,4 @@
-"""Supervised PEFT baselines (SPEC §10), trained inside the repeated-LOSO protocol, one model per split.
+"""Supervised PEFT baselines (docs/method.md §10), trained inside the repeated-LOSO protocol, one model per split.
 
 :class:`SupervisedBaseline` runs the whole baseline for one seed (``gaft supervised --config
 configs/baselines/<name>.yaml``). For each (repetition, direction) of the repeated-LOSO protocol it
@@ -56,7 +56,7 @@ log = logging.getLogger(__name__)
 LEAKAGE_CAVEAT = (
     "retrain_every_repetition: false: each direction's adapter was trained once, on repetition 0's outer "
     "training set, and reused for every repetition; test normals of later repetitions were seen in training, "
-    "so their LOSO scores are optimistic (SPEC §10)"
+    "so their LOSO scores are optimistic (docs/method.md §10)"
 )
 # Trainer arguments the runner sets itself, per (repetition, direction)
 RESERVED_TRAINER_KEYS = ("logger", "callbacks", "default_root_dir", "enable_checkpointing")
