@@ -21,8 +21,8 @@ def lightning_cli(args: Sequence[str] | None = None, run: bool = True):
 
 
 def _overview() -> str:
-    from gaft.version import __version__
     from gaft.commands import discover
+    from gaft.version import __version__
 
     lines = [f"gaft {__version__}: Geo-Anchored Fine-Tuning", "", "usage: gaft COMMAND [options]", ""]
     lines.append("training and evaluation (LightningCLI: --config FILE, --print_config, overrides):")

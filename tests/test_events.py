@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 
+from gaft.evaluation.chunk import evaluate_chunk
 from gaft.evaluation.events import (
     AlarmRuleError,
     StreamingAlarm,
@@ -20,7 +21,6 @@ from gaft.evaluation.events import (
     time_order,
 )
 from gaft.evaluation.features import FeatureTable, synthetic_feature_table
-from gaft.evaluation.chunk import evaluate_chunk
 from gaft.evaluation.protocol import ProtocolConfig, ProtocolError, run_protocol
 from gaft.evaluation.schema import EVENT_COLUMNS, RESULT_COLUMNS, read_results
 from gaft.evaluation.splits import LosoSplitter

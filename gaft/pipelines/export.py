@@ -22,7 +22,6 @@ from typing import Any
 
 import torch
 
-from gaft.version import __version__
 from gaft.adapters.io import backbone_record, load_adapter
 from gaft.adapters.lora import LoRAAdapter
 from gaft.backbone import BackboneConfig
@@ -34,6 +33,7 @@ from gaft.deploy.provenance import adapter_provenance, now
 from gaft.errors import UserError
 from gaft.io import file_sha256
 from gaft.records import differences
+from gaft.version import __version__
 
 EXPORT_FORMATS = ("bundle", "onnx")
 ONNX_OPSET = 17

@@ -19,13 +19,13 @@ from typing import Any
 
 import lightning.pytorch as pl
 
-from gaft.version import __version__
 from gaft.adapters.io import backbone_record
 from gaft.deploy.probe_file import save_probe
 from gaft.deploy.provenance import adapter_provenance, now
 from gaft.evaluation.deploy_probe import DeployableProbe, fit_deployable_probe
 from gaft.modules.extractor import HazardFeatureExtractor
 from gaft.pipelines.hazard import extract_features
+from gaft.version import __version__
 
 
 @dataclass
