@@ -77,7 +77,7 @@ def main() -> None:
         root = work / "tiny"
         generate(root, preset="tiny", seed=0, workers=2, progress=False)
         # start the fork server (it imports Lightning once) before timing, so neither mode pays for it
-        from gaft.pipelines.study.runner import child_context
+        from gaft.pipelines.study.child import child_context
 
         warm = child_context().Process(target=os.getpid)
         warm.start()

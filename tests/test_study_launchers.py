@@ -122,7 +122,7 @@ def test_slots_share_gpus_round_robin_and_cpu_threads_evenly(monkeypatch):
 def _pinned_child(out: str) -> None:
     import torch
 
-    from gaft.pipelines.study.runner import apply_pin
+    from gaft.pipelines.study.child import apply_pin
 
     apply_pin(Pin("3", 1))
     Path(out).write_text(json.dumps({"cuda": os.environ["CUDA_VISIBLE_DEVICES"], "omp": os.environ["OMP_NUM_THREADS"],
@@ -130,7 +130,7 @@ def _pinned_child(out: str) -> None:
 
 
 def test_a_fork_server_child_is_pinned_after_torch_was_imported(tmp_path):
-    from gaft.pipelines.study.runner import child_context
+    from gaft.pipelines.study.child import child_context
 
     process = child_context().Process(target=_pinned_child, args=(str(tmp_path / "pin.json"),))
     process.start()

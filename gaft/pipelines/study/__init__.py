@@ -30,18 +30,16 @@ Layout of the study folder ``OUT``::
     OUT/report/                        Tables 1-3, paired ΔF2, Figure 2 of every finished evaluation
 """
 
+from gaft.pipelines.study.child import Pin, execute, run_step
 from gaft.pipelines.study.launch import LocalPool, StepStatus, SubmititLauncher, describe_status, study_status
 from gaft.pipelines.study.plan import ADAPTER_FILE, Step, plan_study
 from gaft.pipelines.study.runner import (
     Launcher,
-    Pin,
     StepRecord,
     StudyOutcome,
     StudyRun,
     describe_plan,
-    execute,
     run_sequential,
-    run_step,
     run_study,
 )
 from gaft.pipelines.study.schema import (
@@ -51,7 +49,6 @@ from gaft.pipelines.study.schema import (
     ReportSettings,
     Study,
     StudyError,
-    add_study_arguments,
     load_study,
     missing_files,
     parse_study,
@@ -79,7 +76,6 @@ __all__ = [
     "StudyOutcome",
     "StudyRun",
     "SubmititLauncher",
-    "add_study_arguments",
     "describe_plan",
     "describe_status",
     "execute",

@@ -440,47 +440,6 @@ def load_study(path: str | os.PathLike, overrides: Mapping[str, Any] | None = No
     return parse_study(raw, str(path), overrides)
 
 
-def add_study_arguments(parser) -> None:
-    """The study file's keys as arguments of a jsonargparse parser, so ``--config FILE`` reads a study file
-    and dotted flags override it (``--data.hazard DIR``, ``--protocol.repetitions 3``). Unset values are
-    ``None`` (or empty), and :func:`parse_study` applies the defaults."""
-    from typing import Any as AnyValue
-
-    parser.add_argument("--name", type=str | None, default=None, help="study name (default: the file's stem)")
-    parser.add_argument("--out", type=str | None, default=None, help="study folder")
-    parser.add_argument("--data.traversal", type=str | None, default=None, help="Stage 1 RGB-D traversal set")
-    parser.add_argument("--data.hazard", type=str | None, default=None, help="Stage 2 hazard set")
-    parser.add_argument("--backbone.name", type=str | None, default=None, help="backbone preset of every step")
-    parser.add_argument("--backbone.weights", type=str | None, default=None, help="backbone weights file")
-    parser.add_argument("--seeds", type=int | list[int] | str | None, default=None,
-                        help="number of seeds, a list, or comma-separated seeds (default: 1)")
-    parser.add_argument("--protocol", type=dict[str, AnyValue], default={},
-                        help="ProtocolConfig fields of every evaluation (--protocol.repetitions 3)")
-    defaults = ReportSettings()
-    parser.add_argument("--report.reference", type=str | None, default=None,
-                        help=f"reference method of the paired ΔF2 (default: {defaults.reference})")
-    parser.add_argument("--report.draws", type=int | None, default=None,
-                        help=f"bootstrap draws (default: {defaults.draws})")
-    parser.add_argument("--report.seed", type=int | None, default=None,
-                        help=f"bootstrap seed (default: {defaults.seed})")
-    for kind, command in zip(STEP_KINDS, ("gaft fit", "gaft test", "gaft supervised"), strict=True):
-        parser.add_argument(f"--overrides.{kind}", type=dict[str, AnyValue], default={},
-                            help=f"values over the configs of every {kind} step ({command})")
-    parser.add_argument("--slurm.cluster", type=str | None, default=None,
-                        help="executor of --launcher submitit: slurm or local (default: slurm where srun exists)")
-    flag_types = {list: list[str], dict: dict[str, AnyValue], (int, float): float}
-    for key, (kind, meaning) in SLURM_KEYS.items():
-        default = f" (default: {SLURM_DEFAULTS[key]})" if key in SLURM_DEFAULTS else ""
-        parser.add_argument(f"--slurm.{key}", type=flag_types.get(kind, kind) | None, default=None,
-                            help=f"every job: {meaning}{default}")
-    for kind in STEP_KINDS:
-        parser.add_argument(f"--slurm.{kind}", type=dict[str, AnyValue], default={},
-                            help=f"job resources of the {kind} steps over the common ones "
-                                 f"(--slurm.{kind}.timeout_min 60)")
-    parser.add_argument("--methods", type=list[dict[str, AnyValue]] | None, default=None,
-                        help="the entries (see the study file format in gaft.pipelines.study.schema)")
-
-
 def missing_files(study: Study) -> list[str]:
     """``"methods[i].key: PATH"`` for every config file of the study that does not exist."""
     missing = []

@@ -1,7 +1,7 @@
 """Launchers of a study's steps beyond one at a time: several at once on one machine, or submitit jobs.
 
 A launcher is a callable given to :func:`gaft.pipelines.study.run_study` (``launcher=``); every one runs a
-step through the same in-process call (:func:`gaft.pipelines.study.runner.execute_logged`) and checks what
+step through the same in-process call (:func:`gaft.pipelines.study.child.execute_logged`) and checks what
 it left with the same :func:`gaft.pipelines.study.runner.finish`, and every step writes to its fixed
 folder, so the files are the same whichever launcher ran them.
 

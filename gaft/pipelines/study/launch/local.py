@@ -2,13 +2,13 @@
 
 :func:`schedule` walks the plan's dependency graph with :class:`graphlib.TopologicalSorter` (a step is
 ready when the steps of its ``after`` are done): up to N ready steps run at once, in plan order, each in
-a slot (:class:`~gaft.pipelines.study.runner.Pin`: a GPU of ``CUDA_VISIBLE_DEVICES`` round-robin, and an
+a slot (:class:`~gaft.pipelines.study.child.Pin`: a GPU of ``CUDA_VISIBLE_DEVICES`` round-robin, and an
 even share of the CPU threads). A failed step holds back only what depends on it: the independent steps
 go on, and the study ends failed. The same walk serves submitit's local executor
 (:mod:`gaft.pipelines.study.launch.slurm`), which has no dependencies of its own.
 
 :class:`LocalPool` starts each step as a child of the fork server, as the sequential runner does, and pins
-it at the start of the child (:func:`~gaft.pipelines.study.runner.apply_pin`). One process per step rather
+it at the start of the child (:func:`~gaft.pipelines.study.child.apply_pin`). One process per step rather
 than :class:`concurrent.futures.ProcessPoolExecutor`: a pool whose worker dies (the kernel's OOM killer, a
 crash in a native library) is broken and ends every sibling with it, while a study wants the other fits to
 finish; and a step must not reuse a worker that ran another.
@@ -24,14 +24,13 @@ from graphlib import TopologicalSorter
 from pathlib import Path
 from typing import Any
 
+from gaft.pipelines.study.child import Pin, start_step
 from gaft.pipelines.study.plan import Step
 from gaft.pipelines.study.runner import (
-    Pin,
     StepRecord,
     StudyRun,
     duration,
     finish,
-    start_step,
 )
 from gaft.pipelines.study.state import DONE, PARTIAL, step_to_run
 

@@ -3,7 +3,7 @@ training: ``submitit.AutoExecutor(folder=OUT/slurm/%j)``, ``update_parameters`` 
 section (:meth:`gaft.pipelines.study.schema.Study.resources`), one job array per group of like steps.
 
 A job runs :func:`run_job`: the step in the job's own process (the same
-:func:`~gaft.pipelines.study.runner.execute_logged` a fork-server child runs, output in ``OUT/logs``), then
+:func:`~gaft.pipelines.study.child.execute_logged` a fork-server child runs, output in ``OUT/logs``), then
 :func:`~gaft.pipelines.study.runner.finish`, then its outcome into ``OUT/study_log.jsonl``, so a finished
 step is finished on disk whether or not ``gaft study`` still waits for it.
 
@@ -33,17 +33,14 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from gaft.pipelines.study.child import Pin, apply_pin, execute_logged, write_command_line
 from gaft.pipelines.study.launch.local import Running, local_pins, schedule
 from gaft.pipelines.study.plan import Step
 from gaft.pipelines.study.runner import (
-    Pin,
     StepRecord,
     StudyRun,
-    apply_pin,
-    execute_logged,
     finish,
     log_path,
-    write_command_line,
 )
 from gaft.pipelines.study.schema import Study, StudyError
 from gaft.pipelines.study.state import DONE, PARTIAL, append_log, read_log, step_state, step_to_run
