@@ -41,21 +41,9 @@ trainer:
   enable_progress_bar: true
   enable_model_summary: false
 pooling: rollout
-protocol:
+protocol:  # only what differs from the paper's settings (gaft.evaluation.protocol.ProtocolConfig)
   repetitions: 3
-  seed: 0
-  folds: 5
-  beta: 2.0
-  normal_split_by: frame
   chunk: 3
-  probe:
-    lr: 0.01
-    steps: 300
-    weight_decay: 0.0
-    alpha: 0.75
-    gamma: 2.0
-  tensorboard: true
-  progress: true
 data:
   class_path: gaft.data.hazard_datamodule.HazardDataModule
   init_args:

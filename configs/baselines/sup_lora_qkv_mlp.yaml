@@ -46,21 +46,7 @@ trainer:                  # Lightning Trainer arguments of each (repetition, dir
   enable_progress_bar: true
   enable_model_summary: false
 pooling: rollout          # features the protocol evaluates
-protocol:
-  repetitions: 50
-  seed: 0                 # the splits: shared with every method, never change it per method
-  folds: 5
-  beta: 2.0
-  normal_split_by: frame
-  chunk: 10
-  probe:
-    lr: 0.01
-    steps: 300
-    weight_decay: 0.0
-    alpha: 0.75
-    gamma: 2.0
-  tensorboard: true
-  progress: true
+protocol: {}  # the paper's LOSO settings: gaft.evaluation.protocol.ProtocolConfig (--print_config)
 data:
   class_path: gaft.data.hazard_datamodule.HazardDataModule
   init_args:

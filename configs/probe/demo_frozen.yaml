@@ -25,21 +25,10 @@ model:
     method: demo_frozen
     run: null
     out_dir: runs/probe/demo_frozen
-    protocol:
+    protocol:  # only what differs from the paper's settings (gaft.evaluation.protocol.ProtocolConfig)
       repetitions: 5
-      seed: 0
-      folds: 3  # the tiny set has 3-4 positives per scenario; the paper protocol uses 5
-      beta: 2.0
-      normal_split_by: frame
+      folds: 3
       chunk: 5
-      probe:
-        lr: 0.01
-        steps: 300
-        weight_decay: 0.0
-        alpha: 0.75
-        gamma: 2.0
-      tensorboard: true
-      progress: true
 data:
   class_path: gaft.data.hazard_datamodule.HazardDataModule
   init_args:

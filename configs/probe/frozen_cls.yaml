@@ -24,21 +24,7 @@ model:
     method: frozen_cls
     run: null
     out_dir: runs/probe/frozen_cls
-    protocol:
-      repetitions: 50
-      seed: 0
-      folds: 5
-      beta: 2.0
-      normal_split_by: frame
-      chunk: 10
-      probe:
-        lr: 0.01
-        steps: 300
-        weight_decay: 0.0
-        alpha: 0.75
-        gamma: 2.0
-      tensorboard: true
-      progress: true
+    protocol: {}  # the paper's LOSO settings: gaft.evaluation.protocol.ProtocolConfig (--print_config)
 data:
   class_path: gaft.data.hazard_datamodule.HazardDataModule
   init_args:
