@@ -10,24 +10,10 @@ the time per image of (b) to (a) (target <= 1.25).
 from __future__ import annotations
 
 import argparse
-import time
 import warnings
 
 import torch
-
-
-def _time(steps, iters: int, warmup: int) -> list[float]:
-    """Median seconds per call of each step; the steps alternate so that load drift hits them alike."""
-    for _ in range(warmup):
-        for step in steps:
-            step()
-    times: list[list[float]] = [[] for _ in steps]
-    for _ in range(iters):
-        for step, record in zip(steps, times):
-            start = time.perf_counter()
-            step()
-            record.append(time.perf_counter() - start)
-    return [sorted(record)[len(record) // 2] for record in times]
+from timing import median_times  # bench/timing.py
 
 
 def main() -> None:
@@ -65,7 +51,7 @@ def main() -> None:
 
     print(f"{args.backbone}, batch {args.batch}, {args.img_size} px, {torch.get_num_threads()} CPU threads, "
           f"median of {args.iters} after {args.warmup} warm-up")
-    t_a, t_b = _time([fused, with_rollout], args.iters, args.warmup)
+    t_a, t_b = median_times([fused, with_rollout], args.iters, args.warmup)
     print(f"(a) fused forward, no_grad:            {args.batch / t_a:8.2f} images/s  ({t_a:.3f} s/batch)")
     print(f"(b) forward + rollout, no_grad:        {args.batch / t_b:8.2f} images/s  ({t_b:.3f} s/batch)")
 
@@ -79,7 +65,7 @@ def main() -> None:
         for param in adapter.parameters():
             param.grad = None
 
-    (t_c,) = _time([train_step], args.iters, args.warmup)
+    (t_c,) = median_times([train_step], args.iters, args.warmup)
     print(f"(c) lora_qkv_mlp fwd+bwd with rollout: {args.batch / t_c:8.2f} images/s  ({t_c:.3f} s/batch)")
     print(f"ratio b/a (time per image): {t_b / t_a:.3f}  (target <= 1.25)")
 

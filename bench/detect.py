@@ -31,20 +31,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
-
-def _time(steps, iters: int, warmup: int) -> list[float]:
-    """Median seconds per call of each step; the steps alternate so that load drift hits them alike."""
-    for _ in range(warmup):
-        for step in steps:
-            step()
-    times: list[list[float]] = [[] for _ in steps]
-    for _ in range(iters):
-        for step, record in zip(steps, times):
-            start = time.perf_counter()
-            step()
-            record.append(time.perf_counter() - start)
-    return [sorted(record)[len(record) // 2] for record in times]
+from timing import median_times  # bench/timing.py
 
 
 def import_seconds(module: str) -> float:
@@ -112,7 +99,7 @@ def bench_detect_folder(bundle: Path, frames: np.ndarray, batch: int, iters: int
             for i in range(0, count, batch):
                 detector(decoded[i : i + batch])
 
-        seconds, direct_seconds = _time([lambda: detect(detector, folder, out, config), direct], iters, warmup=1)
+        seconds, direct_seconds = median_times([lambda: detect(detector, folder, out, config), direct], iters, warmup=1)
     print(f"batch {batch}: (d) gaft detect on a folder of {count} PNGs {count / seconds:7.2f} img/s, alternating "
           f"with (b) on the same frames {count / direct_seconds:7.2f} img/s: rate ratio "
           f"{direct_seconds / seconds:.3f} (target >= 0.85)")
@@ -134,7 +121,7 @@ def cpu_cases(backbone, detector, session, frames: np.ndarray, iters: int, warmu
         session.run(None, {"rgb": frames})
 
     steps = [bare, eager] + ([runtime] if session is not None else [])
-    return [len(frames) / t for t in _time(steps, iters, warmup)]
+    return [len(frames) / t for t in median_times(steps, iters, warmup)]
 
 
 def gpu_cases(backbone, detector, frames: np.ndarray, iters: int, warmup: int) -> list[float]:
@@ -149,7 +136,7 @@ def gpu_cases(backbone, detector, frames: np.ndarray, iters: int, warmup: int) -
     def eager() -> None:
         detector(frames)  # copies the answer to the host, which synchronises
 
-    return [len(frames) / t for t in _time([bare, eager], iters, warmup)]
+    return [len(frames) / t for t in median_times([bare, eager], iters, warmup)]
 
 
 def main() -> None:

@@ -22,32 +22,15 @@ import argparse
 import gc
 import resource
 import sys
-import time
 import warnings
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 import yaml
+from timing import median_times  # bench/timing.py
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def _median_times(steps, iters: int, warmup: int, sync) -> list[float]:
-    """Median seconds per call; cases alternate so that load drift on shared cores hits them alike."""
-    for _ in range(warmup):
-        for step in steps:
-            step()
-    sync()
-    records: list[list[float]] = [[] for _ in steps]
-    for _ in range(iters):
-        for step, record in zip(steps, records):
-            sync()
-            start = time.perf_counter()
-            step()
-            sync()
-            record.append(time.perf_counter() - start)
-    return [sorted(r)[len(r) // 2] for r in records]
 
 
 def build_module(config_path: Path, backbone: str | None, adapter_name: str | None):
@@ -139,7 +122,7 @@ def main() -> int:
         optimizer.step()
 
     names = ("gaft", "frozen", "plain")
-    times = _median_times([measured(n, f) for n, f in zip(names, (gaft_step, frozen_forward, plain_step))],
+    times = median_times([measured(n, f) for n, f in zip(names, (gaft_step, frozen_forward, plain_step))],
                           args.iters, args.warmup, sync)
 
     name = module.hparams["adapter"].get("name") or module.hparams["adapter"].get("class_path")

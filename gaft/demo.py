@@ -115,7 +115,7 @@ def deploy(study, hazard: str, console) -> Path | None:
         ("export", ["export", "--backbone.name", "tiny", "--adapter", str(adapter), "--probe", str(out / "probe"),
                     "--out", str(out / "detector")]),
         ("detect", ["detect", "--detector", str(out / "detector"), "--input", hazard, "--out", str(out / "detect"),
-                    "--evaluate", "true", "--alarm", "2/3"]),
+                    "--evaluate", "--alarm", "2/3"]),
     ]
     for name, argv in steps:
         console.print(f"$ gaft {' '.join(argv)}", markup=False)

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-SCRIPTS = sorted((REPO / "bench").glob("*.py"))
+SCRIPTS = sorted(p for p in (REPO / "bench").glob("*.py") if p.name != "timing.py")  # timing.py: shared helper
 
 
 def test_there_are_bench_scripts():
