@@ -12,6 +12,8 @@ Lightning commands. A command module defines:
   ``class_path`` values are already objects (import heavy modules inside);
 
 or, for a command with verbs (``gaft data index``), ``VERBS: dict[name, Verb]`` instead of the two functions.
+A yes/no option is ``type=bool, default=False, nargs="?", const=True``: ``--dry_run`` alone and
+``--dry_run true|false`` both work, as every boolean of a config does.
 Modules are found by name, so adding a command is adding a file; ``NAME`` overrides the module name.
 """
 

@@ -33,11 +33,11 @@ def add_arguments(parser) -> None:
                         help="temporal alarm 'k/n': alarm when k of the last n frames reach the threshold")
     parser.add_argument("--batch_size", type=int, default=8, help="frames per detector call")
     parser.add_argument("--device", type=str, default="cpu", help="torch device of the detector (cpu, cuda, cuda:1)")
-    parser.add_argument("--evaluate", action="store_true",
+    parser.add_argument("--evaluate", type=bool, default=False, nargs="?", const=True,
                         help="event-level evaluation of a hazard manifest with labels and sequences (events.json)")
     parser.add_argument("--max_frames", type=int | None, default=None,
                         help="stop after this many input frames (a camera runs until Ctrl-C without it)")
-    parser.add_argument("--no_progress", action="store_true", help="no progress bar")
+    parser.add_argument("--no_progress", type=bool, default=False, nargs="?", const=True, help="no progress bar")
 
 
 def run(cfg) -> int:

@@ -84,19 +84,21 @@ def add_arguments(parser) -> None:
     parser.add_argument("--only", type=list[str] | str | None, default=None,
                         help="run only these entries: ids, comma-separated (and the Stage 1 they reuse)")
     parser.add_argument("--max_steps", type=int | None, default=None, help="stop after running N steps")
-    parser.add_argument("--no_report", action="store_true", help="do not build the report at the end")
-    parser.add_argument("--dry_run", action="store_true",
+    parser.add_argument("--no_report", type=bool, default=False, nargs="?", const=True,
+                        help="do not build the report at the end")
+    parser.add_argument("--dry_run", type=bool, default=False, nargs="?", const=True,
                         help="list the steps, their state, configs and values; run nothing")
-    parser.add_argument("--verbose", action="store_true", help="show each step's output here, not in OUT/logs")
+    parser.add_argument("--verbose", type=bool, default=False, nargs="?", const=True,
+                        help="show each step's output here, not in OUT/logs")
     parser.add_argument("--launcher", type=Literal["local", "submitit"], default="local",
                         help="local: steps on the local machine; submitit: each step a job (SLURM, or --slurm.cluster "
                              "local)")
     parser.add_argument("--parallel", type=int, default=1,
                         help="independent steps at once on one machine, each on its own GPU or share of the CPU "
                              "threads (with --launcher submitit and the local cluster: jobs at once)")
-    parser.add_argument("--status", action="store_true",
+    parser.add_argument("--status", type=bool, default=False, nargs="?", const=True,
                         help="show each step: done / queued / running / failed / partial / todo, its job and log")
-    parser.add_argument("--wait", action="store_true",
+    parser.add_argument("--wait", type=bool, default=False, nargs="?", const=True,
                         help="--launcher submitit on SLURM: wait for the jobs, then build the report")
 
 
