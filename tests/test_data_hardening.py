@@ -18,7 +18,8 @@ from gaft.data.forent_datamodule import ForEntDataModule
 from gaft.data.frame_prior import NothingProducedError, PriorCacheError, compute_priors
 from gaft.data.hazard import HazardManifest, ManifestError
 from gaft.data.hazard_datamodule import HazardDataModule
-from gaft.data.rgbd import DatasetError, TraversalSet, index_folder, load_camera, read_depth
+from gaft.data.index import index_folder
+from gaft.data.rgbd import DatasetError, TraversalSet, load_camera, read_depth
 from gaft.io import atomic_write
 from gaft.priors import Proximity
 from gaft.priors.cache import LOCK_FILE, PriorLock

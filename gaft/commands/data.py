@@ -41,7 +41,7 @@ def _build(cls, cfg):
 
 
 def index_arguments(parser) -> None:
-    from gaft.data.rgbd import index_folder
+    from gaft.data.index import index_folder
 
     parser.description = ("Pair RGB and depth files with the same path below their folders (same subfolder, same "
                           "stem) and write ROOT/manifest.csv atomically. Files left unpaired are reported.")
@@ -54,7 +54,8 @@ def index_run(cfg) -> int:
     import inspect
     from pathlib import Path
 
-    from gaft.data.rgbd import DEFAULT_CAMERA, MANIFEST, DatasetError, index_folder, write_manifest
+    from gaft.data.index import index_folder, write_manifest
+    from gaft.data.rgbd import DEFAULT_CAMERA, MANIFEST, DatasetError
 
     root = Path(cfg.root)
     target = root / MANIFEST

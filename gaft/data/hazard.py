@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from gaft.data.image_header import ImageHeaderError, image_header
-from gaft.data.rgbd import OUTSIDE_ROOT_HINT, RootGuard
+from gaft.data.root import OUTSIDE_ROOT_HINT, RootGuard
 from gaft.errors import UserError
 
 MANIFEST_NAME = "manifest.csv"
