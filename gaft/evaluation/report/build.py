@@ -20,18 +20,14 @@ from typing import Any
 
 from gaft.evaluation.provenance import adapter_record, backbones, lora_scale
 from gaft.evaluation.report.cells import csv_text, jsonable
+from gaft.evaluation.report.events import EVENT_TABLE_COLUMNS, event_table, event_table_markdown
 from gaft.evaluation.report.figure import figure2
+from gaft.evaluation.report.paired import PAIRED_COLUMNS, paired_markdown, paired_table
 from gaft.evaluation.report.stage1 import STAGE1_COLUMNS, figure_files, stage1_markdown, stage1_runs, stage1_table
 from gaft.evaluation.report.tables import (
-    EVENT_TABLE_COLUMNS,
-    PAIRED_COLUMNS,
     TABLE1_COLUMNS,
     TABLE2_COLUMNS,
     TABLE3_COLUMNS,
-    event_table,
-    event_table_markdown,
-    paired_markdown,
-    paired_table,
     table1,
     table1_labels,
     table1_markdown,

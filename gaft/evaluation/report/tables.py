@@ -1,4 +1,4 @@
-"""Rows of the paper's Tables 1-3, of paired ΔF2 and of the event-level table, and their Markdown (docs/method.md §11).
+"""Rows of the paper's Tables 1-3 and their Markdown (docs/method.md §11).
 
 Every table is a list of row dicts (the CSV's columns, :data:`TABLE1_COLUMNS` and so on) with the paper's
 figures beside ours where the method names match; ``*_markdown`` renders the rows for report.md.
@@ -8,15 +8,15 @@ a frozen backbone that is not DINOv2 for what it is ("Frozen tiny ViT, random in
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
 from gaft.evaluation import paper
 from gaft.evaluation.evaluations import NO_RUN, Evaluations, RunInfo
-from gaft.evaluation.report.cells import DASH, format_params, interval, markdown_table, missing, num, pm
-from gaft.evaluation.stats import MethodStats, PairingError, compare, run_and_method_stats
+from gaft.evaluation.report.cells import DASH, format_params, markdown_table, missing, num, pm
+from gaft.evaluation.stats import MethodStats, run_and_method_stats
 
 CI_LEVEL = 0.95
 
@@ -75,17 +75,7 @@ TABLE3_COLUMNS = (
     "kind", "group", "factor", "setting", "method", "label", "f2_mean", "f2_sd", "sd_over", "n_runs",
     "n_repetitions", "paper_f2", "paper_f2_sd", "lora_scale",
 )  # fmt: skip
-EVENT_TABLE_COLUMNS = (
-    "kind", "method", "name", "event_recall_mean", "event_recall_sd", "mean_lead_frames_mean", "mean_lead_frames_sd",
-    "false_alarms_per_1k_mean", "false_alarms_per_1k_sd", "sd_over", "n_runs", "n_repetitions", "events_per_direction",
-)  # fmt: skip
-PAIRED_COLUMNS = (
-    "a", "b", "name_b", "delta_f2", "low", "high", "level", "n_runs", "n_pairs", "draws", "seed",
-    "paper_delta_f2", "paper_low", "paper_high", "status",
-)  # fmt: skip
-
-
-def _stats_by_metric(evaluations: Evaluations, metrics: Sequence[str]) -> dict[str, MethodStats]:
+def stats_by_metric(evaluations: Evaluations, metrics: Sequence[str]) -> dict[str, MethodStats]:
     return {m: run_and_method_stats(evaluations, m)[1] for m in metrics}
 
 
@@ -131,7 +121,7 @@ def table1(evaluations: Evaluations, labels: Sequence[str], refs: dict[str, floa
 
     ``best_run_f2`` is the best single run's mean F2 (``best_run`` its index), as the paper quotes one.
     """
-    stats = _stats_by_metric(evaluations, ("f2", "recall", "precision"))
+    stats = stats_by_metric(evaluations, ("f2", "recall", "precision"))
     best = _best_runs(evaluations)
     infos = evaluations.entries()
     rows: list[dict[str, Any]] = []
@@ -217,7 +207,7 @@ def table2(evaluations: Evaluations, labels: Sequence[str], refs: dict[str, floa
            backbones: Mapping[str, str] | None = None) -> list[dict]:
     """Rows of Table 2: within-scenario fit (inner-CV, outer-train F2) vs LOSO transfer, per method."""
     metrics = ("inner_cv_f2", "outer_train_f2", "f2", "predicted_positive_rate", "zero_recall")
-    stats = _stats_by_metric(evaluations, metrics)
+    stats = stats_by_metric(evaluations, metrics)
     rows: list[dict[str, Any]] = []
     for ref in _reference_rows(refs):
         rows.append(
@@ -375,109 +365,3 @@ def _lora_scale_note(rows: Sequence[dict]) -> str:
     return ("LoRA scale: the factor in front of B·A. The paper's \"r = 32, α = 0.5\" reads as an absolute scale "
             "0.5 (`alpha_mode: absolute`, gaft's default) or as Hu et al.'s α/r = 0.0156 (`alpha_mode: ratio`, the "
             f"\"LoRA α reading\" rows). {held} See docs/method.md §14 D7.1.")
-
-
-def event_table(evaluations: Evaluations, labels: Sequence[str],
-                backbones: Mapping[str, str] | None = None) -> list[dict]:
-    """Rows of the event-level table: event recall, lead and false alarms per 1,000 frames (mean ± SD of run means).
-
-    An entry whose run directories hold no event-level values (features without sequences, or results
-    written before the event columns) gets empty cells; ``events_per_direction`` is the mean number of
-    held-out failure sequences per evaluation.
-    """
-    metrics = ("event_recall", "mean_lead_frames", "false_alarms_per_1k")
-    stats = _stats_by_metric(evaluations, metrics)
-    rows: list[dict[str, Any]] = []
-    for label in labels:
-        s = {m: stats[m].row(label) for m in metrics}
-        events = evaluations.metrics["events"][evaluations.label == label]
-        known = events[~np.isnan(events)]
-        rows.append(
-            {
-                "kind": "method",
-                "method": label,
-                "name": entry_name(label, backbones),
-                **{f"{m}_{k}": s[m][k] for m in metrics for k in ("mean", "sd")},
-                "sd_over": s["event_recall"]["sd_over"],
-                "n_runs": s["event_recall"]["n_runs"],
-                "n_repetitions": s["event_recall"]["n_repetitions"],
-                "events_per_direction": float(np.mean(known)) if known.size else None,
-            }
-        )
-    return rows
-
-
-def event_table_markdown(rows: Sequence[dict]) -> str:
-    header = ("Method", "Event recall", "Lead (frames)", "False alarms / 1k frames", "Events per direction",
-              "Runs × reps")  # fmt: skip
-    body = [
-        (
-            r["name"],
-            pm(r.get("event_recall_mean"), r.get("event_recall_sd"), 3),
-            pm(r.get("mean_lead_frames_mean"), r.get("mean_lead_frames_sd"), 1),
-            pm(r.get("false_alarms_per_1k_mean"), r.get("false_alarms_per_1k_sd"), 2),
-            num(r.get("events_per_direction"), 1),
-            f"{r['n_runs']} × {r['n_repetitions']}",
-        )
-        for r in rows
-    ]
-    return markdown_table(header, body)
-
-
-def paired_table(
-    evaluations: Evaluations,
-    reference: str,
-    labels: Sequence[str],
-    draws: int,
-    seed: int,
-    notes: list[str],
-    progress: Callable[[], None] | None = None,
-    backbones: Mapping[str, str] | None = None,
-) -> list[dict]:
-    """Paired ΔF2 of ``reference`` vs every other entry of ``labels``, with hierarchical-bootstrap intervals."""
-    rows: list[dict[str, Any]] = []
-    for other in labels:
-        if other == reference:
-            continue
-        known = paper.PAIRED_DELTA_F2.get((reference, other))
-        row: dict[str, Any] = {
-            "a": reference,
-            "b": other,
-            "name_b": entry_name(other, backbones),
-            "level": CI_LEVEL,
-            "draws": draws,
-            "seed": seed,
-            "paper_delta_f2": known[0] if known else None,
-            "paper_low": known[1] if known else None,
-            "paper_high": known[2] if known else None,
-        }
-        try:
-            result = compare(evaluations, reference, other, "f2", draws=draws, seed=seed, level=CI_LEVEL)
-        except PairingError as err:
-            notes.append(f"paired ΔF2 {reference} vs {other} not computed: {err}")
-            row["status"] = f"not paired: {err}"
-            rows.append(row)
-            continue
-        row.update(
-            delta_f2=result.estimate,
-            low=result.low,
-            high=result.high,
-            n_runs=result.n_runs,
-            n_pairs=result.n_values,
-            status="ok",
-        )
-        rows.append(row)
-        if progress is not None:
-            progress()
-    return rows
-
-
-def paired_markdown(rows: Sequence[dict], reference: str, backbones: Mapping[str, str] | None = None) -> str:
-    header = (f"{entry_name(reference, backbones)} vs", "ΔF2 [95% CI]", "Runs", "Paired evaluations",
-              "Paper ΔF2 [95% CI]")
-    body = []
-    for r in rows:
-        ours = interval(r.get("delta_f2"), r.get("low"), r.get("high")) if r["status"] == "ok" else "not paired"
-        paper_text = interval(r.get("paper_delta_f2"), r.get("paper_low"), r.get("paper_high"))
-        body.append((r["name_b"], ours, str(r.get("n_runs", "—")), str(r.get("n_pairs", "—")), paper_text))
-    return markdown_table(header, body)
