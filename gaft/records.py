@@ -7,7 +7,7 @@ here, so that every refusal names the differing keys the same way: ``key: record
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 MISSING = "<not set>"
@@ -42,3 +42,17 @@ def differences(recorded: Mapping[str, Any], requested: Mapping[str, Any],
     a, b = flatten(recorded), flatten(requested)
     return [template.format(key=key, recorded=repr(a.get(key, MISSING)), requested=repr(b.get(key, MISSING)))
             for key in differing_keys(recorded, requested)]
+
+
+def format_problem(record: object, source: object, kind: str, fmt: str, version: int,
+                   required: Sequence[str]) -> str | None:
+    """Why ``record`` is not a ``kind`` record (``"format": fmt``, ``"version": version``, the ``required``
+    keys), naming ``source``; ``None`` when it is. Each file format raises its own error with the text."""
+    if not isinstance(record, Mapping) or record.get("format") != fmt:
+        return f"{source} is not a gaft {kind} record (expected \"format\": \"{fmt}\")"
+    if record.get("version") != version:
+        return f"{source}: {kind} format version {record.get('version')!r}; this gaft reads {version}"
+    missing = [k for k in required if k not in record]
+    if missing:
+        return f"{source}: missing key(s) {', '.join(missing)}"
+    return None

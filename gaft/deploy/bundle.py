@@ -52,7 +52,7 @@ from gaft.backbone import VisionTransformer
 from gaft.deploy.network import DetectorNetwork
 from gaft.errors import UserError
 from gaft.io import atomic_write
-from gaft.records import differences
+from gaft.records import differences, format_problem
 
 FORMAT = "gaft-detector"
 VERSION = 1
@@ -208,13 +208,9 @@ def read_bundle(path: str | os.PathLike) -> Bundle:
                                                  f"{side.name}")
             raise BundleError(f"{side} differs from the record in {weights.name}; rewrite the bundle with 'gaft "
                               "export' instead of editing it. Differing:\n  " + "\n  ".join(lines))
-    if not isinstance(record, dict) or record.get("format") != FORMAT:
-        raise BundleError(f"{source} is not a gaft detector record (expected \"format\": \"{FORMAT}\")")
-    if record.get("version") != VERSION:
-        raise BundleError(f"{source}: detector format version {record.get('version')!r}; this gaft reads {VERSION}")
-    missing = [k for k in REQUIRED_KEYS if k not in record]
-    if missing:
-        raise BundleError(f"{source}: missing key(s) {', '.join(missing)}")
+    problem = format_problem(record, source, "detector", FORMAT, VERSION, REQUIRED_KEYS)
+    if problem:
+        raise BundleError(problem)
     return Bundle(record=record, tensors=tensors, source=weights)
 
 

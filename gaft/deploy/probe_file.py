@@ -40,6 +40,7 @@ from safetensors.torch import save as save_safetensors_bytes
 
 from gaft.errors import UserError
 from gaft.io import atomic_write
+from gaft.records import format_problem
 
 FORMAT = "gaft-probe"
 VERSION = 1
@@ -125,13 +126,9 @@ def load_probe(path: str | os.PathLike) -> ProbeFile:
             (json.loads(metadata.get(METADATA_KEY, "null")), weights)
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise ProbeFileError(f"record of {weights} is not valid JSON ({err})") from err
-    if not isinstance(record, dict) or record.get("format") != FORMAT:
-        raise ProbeFileError(f"{source} is not a gaft probe record (expected \"format\": \"{FORMAT}\")")
-    if record.get("version") != VERSION:
-        raise ProbeFileError(f"{source}: probe format version {record.get('version')!r}; this gaft reads {VERSION}")
-    missing = [k for k in REQUIRED_KEYS if k not in record]
-    if missing:
-        raise ProbeFileError(f"{source}: missing key(s) {', '.join(missing)}")
+    problem = format_problem(record, source, "probe", FORMAT, VERSION, REQUIRED_KEYS)
+    if problem:
+        raise ProbeFileError(problem)
     if "weight" not in tensors or "bias" not in tensors:
         raise ProbeFileError(f"{weights}: tensors 'weight' and 'bias' expected, found {sorted(tensors)}")
     weight = tensors["weight"].float().numpy()
