@@ -57,13 +57,24 @@ def write_json(path: str | os.PathLike, data: Any, **kwargs: Any) -> Path:
     return atomic_write(path, json.dumps(data, **kwargs) + "\n")
 
 
+_SHA256: dict[tuple[str, int, int], str] = {}  # (real path, size, mtime_ns) → sha256, for this process
+
+
 def file_sha256(path: str | os.PathLike) -> str:
-    """sha256 of a file's bytes, read in 1 MiB blocks (weights files, adapter files, caches)."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+    """sha256 of a file's bytes, read in 1 MiB blocks (weights files, adapter files, caches).
+
+    Remembered per process for as long as the file keeps its size and modification time, so a weights
+    file is read once however many modules, pairs or cache keys ask for its identity.
+    """
+    stat = os.stat(path)
+    key = (os.path.realpath(path), stat.st_size, stat.st_mtime_ns)
+    if key not in _SHA256:
+        digest = hashlib.sha256()
+        with open(path, "rb") as handle:
+            for block in iter(lambda: handle.read(1 << 20), b""):
+                digest.update(block)
+        _SHA256[key] = digest.hexdigest()
+    return _SHA256[key]
 
 
 NPY_MAGIC = b"\x93NUMPY"

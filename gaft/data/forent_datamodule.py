@@ -53,7 +53,7 @@ from gaft.priors.cache import (
     read_record,
 )
 from gaft.priors.variants import GeometricPrior, limit_blas_threads
-from gaft.records import differing_keys
+from gaft.records import differences
 
 log = logging.getLogger(__name__)
 
@@ -252,10 +252,8 @@ class ForEntDataModule(pl.LightningDataModule):
             raise DatasetError(f"prior_cache: {stale_format}")
         wanted = cache_record(self.prior.params(), self.size, self.crop)
         if parameters(saved) != wanted:
-            keys = differing_keys(parameters(saved), wanted)
-            flat_saved, flat_wanted = _flatten(parameters(saved)), _flatten(wanted)
-            details = "; ".join(f"{k}: {flat_saved.get(k, '<missing>')!r} in the cache, "
-                                f"{flat_wanted.get(k, '<missing>')!r} in the config" for k in keys)
+            details = "; ".join(differences(parameters(saved), wanted,
+                                            "{key}: {recorded} in the cache, {requested} in the config"))
             raise DatasetError(f"prior_cache {cache / 'prior.json'} was made with other parameters ({details}); "
                                "refusing to train on a stale prior. Point prior_cache at a matching folder, rerun "
                                "'gaft prior' with these parameters, or set prior_cache: null to compute it on the fly.")
@@ -373,16 +371,6 @@ class ForEntDataModule(pl.LightningDataModule):
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         if state_dict:
             self._resume = {"epoch": int(state_dict["epoch"]), "batches_done": int(state_dict["batches_done"])}
-
-
-def _flatten(record: dict, prefix: str = "") -> dict:
-    out = {}
-    for key, value in record.items():
-        if isinstance(value, dict):
-            out.update(_flatten(value, f"{prefix}{key}."))
-        else:
-            out[f"{prefix}{key}"] = value
-    return out
 
 
 __all__ = ["ForEntDataModule", "GlobalBatchSampler", "TraversalDataset", "split_by_sequence"]

@@ -106,7 +106,6 @@ class HazardFeatureExtractor(pl.LightningModule):
         self.images_forwarded = 0  # images that went through the backbone in this process
         self._buffers: dict[str, list[Tensor]] = {}
         self._gathered: dict[str, np.ndarray] | None = None
-        self._weights_sha256: str | None = None
 
     def _format_out_dir(self, template: str) -> Path:
         if "{run}" in template and self.run_index is None:
@@ -119,10 +118,8 @@ class HazardFeatureExtractor(pl.LightningModule):
 
     @property
     def weights_sha256(self) -> str:
-        """sha256 of the backbone's weights (hashed once: a weights file is read whole)."""
-        if self._weights_sha256 is None:
-            self._weights_sha256 = self.backbone_config.weights_hash()
-        return self._weights_sha256
+        """sha256 of the backbone's weights (a file is read once per process: :func:`gaft.io.file_sha256`)."""
+        return self.backbone_config.weights_hash()
 
     def backbone_record(self) -> dict[str, Any]:
         """What the features depend on in the backbone (part of the feature-cache key)."""

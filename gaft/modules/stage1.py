@@ -106,7 +106,6 @@ class GeoAnchoredAdaptation(pl.LightningModule):
         self.warmup_frac, self.min_lr_frac, self.betas = float(warmup_frac), float(min_lr_frac), tuple(betas)
         self.preview_every_n_steps, self.preview_frames = int(preview_every_n_steps), int(preview_frames)
         self.strict_loading = False  # checkpoints hold the adapter only: the frozen backbone comes from its config
-        self._weights_sha256: str | None = None
         self._preview: dict[str, Any] | None = None
         self._excluded: Counter[str] = Counter()
         self._seen = 0
@@ -115,10 +114,8 @@ class GeoAnchoredAdaptation(pl.LightningModule):
     # identity ---------------------------------------------------------------------------------
     @property
     def weights_sha256(self) -> str:
-        """sha256 of the backbone's weights file (of its config for a random init), computed once."""
-        if self._weights_sha256 is None:
-            self._weights_sha256 = self.backbone_config.weights_hash()
-        return self._weights_sha256
+        """sha256 of the backbone's weights file (of its config for a random init); see :func:`gaft.io.file_sha256`."""
+        return self.backbone_config.weights_hash()
 
     # losses -----------------------------------------------------------------------------------
     def rollout(self, images: Tensor, out_size: tuple[int, int]) -> tuple[Tensor, Tensor]:

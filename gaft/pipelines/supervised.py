@@ -141,7 +141,6 @@ class SupervisedBaseline:
         self.tensorboard = bool(tensorboard)
         self.adapter_params = self._count_adapter_parameters()
         self.trained_pairs: list[tuple[int, int]] = []  # (repetition, direction) trained by this object
-        self._weights_sha256: str | None = None
 
     # settings -------------------------------------------------------------------------------------
     @staticmethod
@@ -167,9 +166,7 @@ class SupervisedBaseline:
 
     @property
     def weights_sha256(self) -> str:
-        if self._weights_sha256 is None:
-            self._weights_sha256 = self.backbone.weights_hash()
-        return self._weights_sha256
+        return self.backbone.weights_hash()
 
     def settings(self) -> dict[str, Any]:
         """What the trained adapters depend on; a resumed run must match (recorded in ``protocol.json``)."""

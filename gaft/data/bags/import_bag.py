@@ -40,6 +40,7 @@ from gaft.data.bags.scan import COLOUR, DEPTH, BagScan, TopicRequest, output_cam
 from gaft.data.bags.sync import NS, first_of_each_stamp, pair_nearest, stamp_text, subsample
 from gaft.data.bags.writer import FrameJob, FrameResult, ProgressBar, frame_pool, run_jobs
 from gaft.io import atomic_write, write_json
+from gaft.records import differences
 
 MANIFEST = "manifest.csv"
 CAMERA_FILE = "camera.json"
@@ -244,10 +245,6 @@ def read_record(path: Path) -> dict | None:
     return record
 
 
-def _differences(old: dict, new: dict) -> list[str]:
-    return [f"{k} {old.get(k)!r} → {new.get(k)!r}" for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
-
-
 def _prepare(root: Path, source: BagSource, config: BagImportConfig) -> dict | None:
     """The bag's existing record when it can be resumed or skipped; None when it starts afresh.
 
@@ -258,7 +255,7 @@ def _prepare(root: Path, source: BagSource, config: BagImportConfig) -> dict | N
     if record is None:
         return None
     other_bag = Path(record["bag"]).resolve() != source.path.resolve()
-    changed = _differences(record["settings"], config.settings())
+    changed = differences(record["settings"], config.settings(), "{key} {recorded} → {requested}")
     if not other_bag and not changed:
         return record
     if not config.overwrite:
