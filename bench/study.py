@@ -31,7 +31,7 @@ SIZE = 42  # 3x3 patches of the tiny ViT
 
 
 def tiny_overrides(out: Path, root: Path, seeds: int, repetitions: int) -> dict:
-    """The demo study's values at test size (the sizes of tests/test_golden.py)."""
+    """The demo study's values at test size (the sizes of tests/pipelines/test_golden.py)."""
     return {
         "out": str(out),
         "data": {"traversal": str(root / "traversal"), "hazard": str(root / "hazard")},

@@ -1,7 +1,12 @@
 import os
 import sys
+from pathlib import Path
 
 import pytest
+
+# The shared fixture builders (synth_fixtures, rgbd_fixtures, ...) live in tests/; the test files in the
+# folders below it mirror the package layout and import them by name.
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 # Tests run on the CPU.
 os.environ.setdefault("CUDA_VISIBLE_DEVICES", "")

@@ -132,7 +132,7 @@ LEAKAGE_NOTE = "trained once per (seed, direction): later test normals were seen
 
 
 def build_study(root: Path) -> Path:
-    """A small study with known numbers (see the module docstring and tests/test_report.py)."""
+    """A small study with known numbers (see the module docstring and tests/evaluation/test_report.py)."""
     root = Path(root)
     for run in range(3):
         write_run(

@@ -15,7 +15,7 @@ from synth_fixtures import tiny_dataset
 from gaft.backbone import BackboneConfig
 from gaft.cli import lightning_cli
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 CONFIGS = REPO / "configs" / "gaft"
 pytestmark = [pytest.mark.filterwarnings("ignore::gaft.backbone.RandomInitWarning"),
               pytest.mark.filterwarnings("ignore::UserWarning"),

@@ -1,7 +1,7 @@
 """Golden test: a tiny version of the demo study gives the same results and report tables as recorded.
 
-The files under ``tests/data/golden/`` were written by this test (``GAFT_WRITE_GOLDEN=1 pytest
-tests/test_golden.py``) before the architecture change of the modules, pipelines and commands; a
+The files under ``tests/pipelines/golden/`` were written by this test (``GAFT_WRITE_GOLDEN=1 pytest
+tests/pipelines/test_golden.py``) before the architecture change of the modules, pipelines and commands; a
 refactoring that changes no result leaves them valid. Every ``results.csv`` of the study (frozen,
 supervised, two GAFT entries) and the report's table CSVs are compared cell by cell: text and integers
 exactly, floats within 1e-9 (the same machine kind gives the same bits; the tolerance only absorbs
@@ -21,8 +21,8 @@ from synth_fixtures import tiny_dataset
 
 from gaft.cli import main
 
-REPO = Path(__file__).resolve().parents[1]
-GOLDEN = Path(__file__).resolve().parent / "data" / "golden"
+REPO = Path(__file__).resolve().parents[2]
+GOLDEN = Path(__file__).resolve().parent / "golden"
 SIZE = 42  # 3x3 patches of the tiny ViT
 TABLES = ("table1.csv", "table2.csv", "table3.csv", "paired.csv")
 

@@ -23,7 +23,7 @@ from gaft.pipelines.study import (
     step_to_run,
 )
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 SIZE = 42  # 3x3 patches: the pipeline runs whole in seconds
 
 

@@ -37,7 +37,7 @@ from gaft.evaluation.splits import LosoSplitter
 from gaft.heads.probe import ProbeConfig
 from gaft.registry import ADAPTERS
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "probe"
+CONFIGS = Path(__file__).resolve().parents[2] / "configs" / "probe"
 SIZE = 42
 BACKBONE = BackboneConfig(name="tiny", img_size=SIZE)
 

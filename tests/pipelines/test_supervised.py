@@ -24,7 +24,7 @@ from gaft.evaluation.splits import LosoSplitter
 from gaft.modules.supervised import SupervisedAdaptation
 from gaft.pipelines.supervised import LEAKAGE_CAVEAT, SupervisedBaseline, instantiate, pair_seed
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 BASELINES = REPO / "configs" / "baselines"
 SIZE = 42
 pytestmark = [pytest.mark.filterwarnings("ignore::gaft.backbone.RandomInitWarning"),

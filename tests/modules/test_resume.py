@@ -15,7 +15,7 @@ import pytest
 import torch
 from stage1_fixtures import make_traversal
 
-HERE = Path(__file__).resolve().parent
+HERE = Path(__file__).resolve().parents[1]  # tests/, where the driver lives
 DRIVER = HERE / "resume_driver.py"
 EPOCHS = 2
 

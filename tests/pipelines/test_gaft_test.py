@@ -16,7 +16,7 @@ from gaft.evaluation.protocol import RESULT_COLUMNS
 from gaft.evaluation.splits import LosoSplitter
 from gaft.modules.extractor import HazardFeatureExtractor
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "probe"
+CONFIGS = Path(__file__).resolve().parents[2] / "configs" / "probe"
 SIZE = 42
 
 

@@ -11,7 +11,7 @@ from gaft.adapters.lora import LoRALinear
 from gaft.cli import lightning_cli
 from gaft.registry import PRIORS
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 BASE = REPO / "configs" / "gaft" / "qkv.yaml"
 ABLATIONS = REPO / "configs" / "ablations"
 GRID = {
