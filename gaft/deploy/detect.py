@@ -1,66 +1,86 @@
-"""``gaft detect``: run a hazard detector over frames, with a temporal alarm, overlays and event-level evaluation.
+"""``gaft detect``: a hazard detector over frames, with a temporal alarm, overlays, clips and event-level evaluation.
 
-:func:`detect` reads frames from any :mod:`~gaft.deploy.sources` reader (image files are decoded by a few
-threads, a video or a camera by one, ahead of the detector), calls the detector on batches, applies the
-k-of-n temporal alarm (:class:`gaft.evaluation.events.StreamingAlarm`; a manifest's window restarts where
-its ``sequence`` changes) and writes, in ``OUT``:
+:func:`detect` is one frame loop: it reads frames from any :mod:`~gaft.deploy.sources` reader (image files
+decoded by a few threads, a video, a camera or a bag by one, ahead of the detector: :mod:`~gaft.deploy.reading`),
+calls the detector on batches, and hands every scored frame, and every frame that could not be scored, to
+small sinks (:mod:`~gaft.deploy.sinks`) that write, in ``OUT``:
 
-- ``detections.csv``: one row per frame the detector saw, ``frame,name,sequence,timestamp,probability,
-  above,alarm`` (``frame``: position in the input; ``timestamp``: seconds, empty when unknown; ``above``:
-  the frame alone reaches the detector's threshold; ``alarm``: the temporal alarm). Rows are flushed after
-  every batch to ``.detections.csv.partial``, which becomes ``detections.csv`` when the run ends (a camera
-  run appends to ``detections.csv`` directly: it ends when it is stopped);
-- ``summary.json``: input, detector, alarm rule, counts (frames, unreadable frames with their reasons,
-  frames above the threshold, frames in alarm, alarm onsets), speed and how the run ended;
-- overlays (``--overlay png|mp4``, :mod:`~gaft.deploy.overlay`);
-- ``events.json`` with ``evaluate`` (a hazard manifest with labels and sequences): the event-level results
-  of :func:`gaft.evaluation.events.evaluate_events` with the same alarm rule, frames ordered by timestamp
-  inside each sequence where the manifest gives every frame one (else in manifest order).
+- ``detections.csv``: one row per frame the detector scored, ``frame,name,sequence,timestamp,probability,
+  above,alarm`` (``frame``: position in the input; ``timestamp``: seconds, empty when unknown — a bag's
+  header stamps; ``above``: the frame alone reaches the detector's threshold; ``alarm``: the k-of-n temporal
+  alarm, whose window restarts where a manifest's ``sequence`` changes). Rows are flushed after every batch
+  to ``.detections.csv.partial``, which becomes ``detections.csv`` when the run ends (a camera run appends to
+  ``detections.csv`` directly: it ends when it is stopped);
+- overlays (``--overlay png|mp4``, :mod:`~gaft.deploy.overlay`); alarm clips (``--clips K``,
+  :mod:`~gaft.deploy.clips`);
+- ``events.json`` with ``evaluate`` (a hazard manifest with labels and sequences) or ``events`` (a bag and
+  the verified interventions of ``gaft data hazard-set``): :mod:`~gaft.deploy.event_sinks`;
+- ``summary.json``, written last and atomically, so that it exists only for a run that ended: input,
+  detector, alarm rule, counts (frames, unreadable frames with their reasons, frames above the threshold,
+  in alarm, alarm onsets), speed, how the run ended and ``failure`` (see below).
 
-An unreadable frame (a missing or corrupt file, a frame the video cannot decode, an image the detector
-refuses) is reported, counted, listed in ``summary.json`` and skipped: it is not a row of the CSV and does
-not enter the alarm window. It never stops the run. Ctrl-C ends the run cleanly with the frames done so far.
+The outputs of an earlier run in ``OUT`` are removed first, ``summary.json`` before anything else: a run
+killed half-way leaves no summary beside its partial outputs (a camera's ``detections.csv`` is kept: it
+is appended to).
+
+A frame that cannot be scored — a missing, corrupt or truncated file, one over the pixel limit, a frame the
+video or bag cannot decode, an image the detector refuses, a non-finite probability — is reported, counted,
+listed in ``summary.json`` and skipped: it is not a row of the CSV and does not enter the alarm window. It
+never stops the run, but a run in which no frame could be scored, or more than half failed, records the
+reason in ``summary.json['failure']`` and ``gaft detect`` exits non-zero (a supervisor trusts exit codes).
+Ctrl-C ends the run cleanly with the frames done so far.
 
 The detector is any object with ``threshold``, ``input_size`` and ``__call__(list of uint8 [H, W, 3]) ->``
 a result with ``probability`` [B], ``alarm`` [B] (the frame reaches the threshold: the detector's own rule,
-``logit ≥ threshold`` for :class:`gaft.deploy.detector.HazardDetector`) and ``heatmap`` [B, h, w] in [0, 1];
-``probability_threshold`` and ``crop`` are used where it has them. Nothing here imports Lightning.
+``logit ≥ threshold`` for :class:`gaft.deploy.detector.HazardDetector`) and ``heatmap`` [B, h, w] in [0, 1]
+(``logit`` [B] is checked for finite values where it is there); ``probability_threshold`` and ``crop`` are
+used where it has them. Nothing here imports Lightning.
 """
 
 from __future__ import annotations
 
-import csv
 import os
-import queue
+import shutil
 import sys
 import threading
 import time
-from collections import deque
-from collections.abc import Callable, Iterator
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any
 
 import cv2
 import numpy as np
 
-from gaft.deploy.overlay import OVERLAY_MODES, OverlayWriter, draw_overlay
+from gaft.deploy.event_sinks import EVENTS_NAME, BagEvents, ManifestEvents
+from gaft.deploy.overlay import OVERLAY_MODES
+from gaft.deploy.reading import DECODE_WORKERS, batches
+from gaft.deploy.sinks import (
+    CSV_COLUMNS,
+    CSV_NAME,
+    AlarmSink,
+    CountSink,
+    CsvSink,
+    OverlaySink,
+    ProgressSink,
+    Run,
+    Scored,
+    Sink,
+    merge_summary,
+)
 from gaft.deploy.sources import Frame, FrameSource, Manifest, open_source
-from gaft.evaluation.events import StreamingAlarm, alarm_onsets, evaluate_events, parse_alarm
+from gaft.errors import UserError
+from gaft.evaluation.events import AlarmRuleError, parse_alarm
 from gaft.io import write_json
 
-CSV_NAME = "detections.csv"
+__all__ = ["CSV_COLUMNS", "CSV_NAME", "DetectConfig", "DetectError", "detect", "format_summary", "run_failure"]
+
 SUMMARY_NAME = "summary.json"
-EVENTS_NAME = "events.json"
-CSV_COLUMNS = ("frame", "name", "sequence", "timestamp", "probability", "above", "alarm")
-DECODE_WORKERS = 4  # most threads decoding image files
-READ_AHEAD = 32  # frames decoded ahead of the detector
-LISTED_UNREADABLE = 1000  # summary.json lists this many unreadable frames (all are counted)
-WARNED_UNREADABLE = 20  # and the log names this many
+OUTPUTS = (SUMMARY_NAME, EVENTS_NAME, f".{CSV_NAME}.partial", "overlays", "overlay.mp4", "clips")  # removed first
+MOST_FAILED = 0.5  # a run where more than this share of frames failed has failed
 
 
-class DetectError(ValueError):
+class DetectError(UserError, ValueError):
     """Settings that cannot run (e.g. ``evaluate`` on an input without labels or sequences)."""
 
 
@@ -76,6 +96,11 @@ class DetectConfig:
         evaluate: event-level evaluation (a hazard manifest with labels and sequences).
         progress: show a progress bar.
         decode_workers: threads decoding image files (0: half the CPU cores, 1 to :data:`DECODE_WORKERS`).
+        allow_outside_root: a manifest may name images outside its folder (a shared image store).
+        clips: per alarm onset, a clip of this many frames before and after (0: none).
+        topic: the image topic when the input is a bag.
+        events: verified interventions (``events.csv`` of ``gaft data hazard-set``) to evaluate a bag against.
+        window, margin, gap: seconds, the positives and normals of ``events`` (as in ``gaft data hazard-set``).
     """
 
     alarm: str = "1/1"
@@ -85,138 +110,156 @@ class DetectConfig:
     evaluate: bool = False
     progress: bool = True
     decode_workers: int = 0
+    allow_outside_root: bool = False
+    clips: int = 0
+    topic: str | None = None
+    events: str | None = None
+    window: float = 4.0
+    margin: float = 0.5
+    gap: float = 10.0
 
     def __post_init__(self) -> None:
-        self.rule = parse_alarm(self.alarm)
-        if self.batch_size < 1:
-            raise DetectError(f"batch_size must be at least 1, got {self.batch_size}")
+        problem = None
+        try:
+            self.rule = parse_alarm(self.alarm)
+        except AlarmRuleError as err:
+            problem = str(err)
+        if problem:  # raised outside the handler: the CLI shows the innermost user error of a chain
+            raise DetectError(f"--alarm: {problem}")
+        for key, low in (("batch_size", 1), ("max_frames", 1), ("clips", 0)):
+            value = getattr(self, key)
+            if value is not None and value < low:
+                raise DetectError(f"{key} must be at least {low}, got {value}")
         if self.overlay not in OVERLAY_MODES:
             raise DetectError(f"overlay must be one of {', '.join(OVERLAY_MODES)}, got {self.overlay!r}")
-        if self.max_frames is not None and self.max_frames < 1:
-            raise DetectError(f"max_frames must be at least 1, got {self.max_frames}")
+        if self.events and not self.topic:
+            raise DetectError("--events evaluates a bag against its interventions; give the bag's --topic too "
+                              "(a hazard manifest is evaluated with --evaluate)")
+        if self.events and self.evaluate:
+            raise DetectError("--evaluate (a hazard manifest) and --events (a bag) exclude each other")
 
 
-# reading ahead ----------------------------------------------------------------------------------
+# the output folder -------------------------------------------------------------------------------
 
 
-_DONE = object()
+def prepare_output(out: Path, keep_csv: bool) -> None:
+    """Create ``out`` and remove what an earlier run wrote there (the summary first); nothing else is touched."""
+    out.mkdir(parents=True, exist_ok=True)
+    names = OUTPUTS if keep_csv else (*OUTPUTS, CSV_NAME)
+    for name in names:
+        path = out / name
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path)
+        elif path.exists() or path.is_symlink():
+            path.unlink()
 
 
-def _threaded(frames: Iterator[Frame], limit: int | None, stop: threading.Event) -> Iterator[Frame]:
-    """Frames of a sequential reader (video, camera), read by a background thread a few frames ahead."""
-    ahead: queue.Queue = queue.Queue(maxsize=READ_AHEAD)
-
-    def produce() -> None:
-        try:
-            for count, frame in enumerate(frames, start=1):
-                ahead.put(frame)
-                if stop.is_set() or (limit is not None and count >= limit):
-                    break
-            ahead.put(_DONE)
-        except BaseException as err:  # handed to the consumer, which raises it
-            ahead.put(err)
-
-    worker = threading.Thread(target=produce, name="gaft-detect-reader", daemon=True)
-    worker.start()
-    try:
-        while True:
-            item = ahead.get()
-            if item is _DONE:
-                return
-            if isinstance(item, BaseException):
-                raise item
-            yield item
-    finally:
-        stop.set()
-        while worker.is_alive():  # unblock a producer waiting on a full queue
-            try:
-                ahead.get(timeout=0.05)
-            except queue.Empty:
-                pass
-        worker.join()
+# calling the detector ----------------------------------------------------------------------------
 
 
-def _pooled(readers: Iterator[Callable[[], Frame]], limit: int | None, workers: int) -> Iterator[Frame]:
-    """Frames of a file reader, decoded by ``workers`` threads up to :data:`READ_AHEAD` frames ahead, in order."""
-    pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="gaft-detect-decode")
-    pending: deque = deque()
-    try:
-        for count, read in enumerate(readers, start=1):
-            pending.append(pool.submit(read))
-            if len(pending) >= READ_AHEAD:
-                yield pending.popleft().result()
-            if limit is not None and count >= limit:
-                break
-        while pending:
-            yield pending.popleft().result()
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
-
-
-def _batches(source: FrameSource, size: int, limit: int | None, stop: threading.Event,
-             workers: int) -> Iterator[list[Frame]]:
-    """Batches of ``size`` frames in input order, decoded ahead of the detector."""
-    readers = getattr(source, "readers", None)
-    frames = _pooled(readers(), limit, workers) if readers is not None else _threaded(iter(source), limit, stop)
-    batch: list[Frame] = []
-    for frame in frames:
-        batch.append(frame)
-        if len(batch) == size:
-            yield batch
-            batch = []
-    if batch:
-        yield batch
-
-
-# the run ----------------------------------------------------------------------------------------
-
-
-class _Progress:
-    def __init__(self, enabled: bool, total: int | None, what: str) -> None:
-        self.bar = None
-        if not enabled:
-            return
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-        columns = [TextColumn(f"detect {what}"), BarColumn(), MofNCompleteColumn(),
-                   TextColumn("{task.fields[rate]}"), TimeElapsedColumn()]  # fmt: skip
-        self.bar = Progress(*columns, transient=False)
-        self.bar.start()
-        self.task = self.bar.add_task("detect", total=total, rate="")
-
-    def advance(self, frames: int, rate: float) -> None:
-        if self.bar is not None:
-            self.bar.update(self.task, advance=frames, rate=f"{rate:.1f} frames/s")
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.stop()
-
-
-def _call(detector, frames: list[Frame]) -> tuple[list[Frame], Any, list[tuple[Frame, str]]]:
+def _score(detector, frames: list[Frame]) -> tuple[Scored | None, list[tuple[Frame, str]]]:
     """Run the detector on readable frames; a frame it refuses (bad input) is retried alone and reported."""
     try:
-        return frames, detector([f.rgb for f in frames]), []
+        result = detector([f.rgb for f in frames])
     except (ValueError, cv2.error) as err:
         if len(frames) == 1:
-            return [], None, [(frames[0], f"the detector refused the frame: {err}")]
-    kept, refused, parts = [], [], []
-    for f in frames:
-        done, result, bad = _call(detector, [f])
-        kept += done
-        refused += bad
-        if result is not None:
-            parts.append(result)
-    if not parts:
-        return [], None, refused
-    merged = type("Merged", (), {})()
-    for key in ("probability", "alarm", "heatmap"):
-        setattr(merged, key, np.concatenate([np.asarray(getattr(p, key)) for p in parts]))
-    return kept, merged, refused
+            return None, [(frames[0], f"the detector refused the frame: {err}")]
+        parts = [_score(detector, [f]) for f in frames]
+        kept = [s for s, _ in parts if s is not None]
+        refused = [r for _, bad in parts for r in bad]
+        if not kept:
+            return None, refused
+        return Scored([f for s in kept for f in s.frames], *(np.concatenate([getattr(s, key) for s in kept])
+                                                             for key in ("probability", "above", "heatmap"))), refused
+    prob = np.asarray(result.probability, dtype=np.float64).reshape(-1)
+    finite = np.isfinite(prob)
+    logit = getattr(result, "logit", None)
+    if logit is not None:
+        finite &= np.isfinite(np.asarray(logit, dtype=np.float64).reshape(-1))
+    above = np.asarray(result.alarm, dtype=bool).reshape(-1)
+    heat = np.asarray(result.heatmap, dtype=np.float32)
+    refused = [(f, f"the detector gave a non-finite probability ({prob[i]})")
+               for i, f in enumerate(frames) if not finite[i]]
+    if not finite.any():
+        return None, refused
+    kept = [f for i, f in enumerate(frames) if finite[i]]
+    return Scored(kept, prob[finite], above[finite], heat[finite]), refused
 
 
-def _fmt_time(value: float | None) -> str:
-    return "" if value is None else repr(float(value))
+# the run -----------------------------------------------------------------------------------------
+
+
+def _sinks(cfg: DetectConfig, src: FrameSource, clock: Callable[[], float]) -> list[Sink]:
+    """The sinks of a run, the alarm first (the others read it)."""
+    sinks: list[Sink] = [AlarmSink(), CountSink(), CsvSink(append=src.kind == "camera")]
+    if cfg.overlay != "none":
+        sinks.append(OverlaySink(cfg.overlay))
+    if cfg.clips:
+        from gaft.deploy.clips import ClipSink
+
+        sinks.append(ClipSink(cfg.clips))
+    if cfg.evaluate:
+        sinks.append(ManifestEvents())
+    if cfg.events:
+        sinks.append(BagEvents(cfg.events, src.name, cfg.window, cfg.margin, cfg.gap))
+    if cfg.progress:
+        total = src.total if cfg.max_frames is None else min(src.total or cfg.max_frames, cfg.max_frames)
+        sinks.append(ProgressSink(total, src.kind, clock))
+    return sinks
+
+
+def _loop(detector, src: FrameSource, sinks: list[Sink], cfg: DetectConfig) -> tuple[int, str]:
+    """Feed every frame of ``src`` to the sinks; returns (frames seen, how the run ended)."""
+    seen, stop = 0, threading.Event()
+    # half the cores at most: the detector's own threads need the rest (oversubscribed OpenMP threads stall)
+    workers = cfg.decode_workers or min(DECODE_WORKERS, max(1, (os.cpu_count() or 1) // 2))
+    try:
+        for batch in batches(src, cfg.batch_size, cfg.max_frames, stop, workers):
+            seen += len(batch)
+            readable = [f for f in batch if f.rgb is not None]
+            failed = [(f, f.error or "unreadable") for f in batch if f.rgb is None]
+            scored, refused = _score(detector, readable) if readable else (None, [])
+            for frame, reason in sorted(failed + refused, key=lambda item: item[0].index):
+                for sink in sinks:
+                    sink.failed(frame, reason)
+            if scored is not None:
+                for sink in sinks:
+                    sink.frame(scored)
+    except KeyboardInterrupt:
+        return seen, "interrupted"
+    finally:
+        stop.set()
+    return seen, "max_frames" if cfg.max_frames is not None and seen >= cfg.max_frames else "end of input"
+
+
+def run_failure(frames: dict[str, int], unreadable: list[dict[str, Any]]) -> str | None:
+    """Why a run produced nothing useful (no frame scored, or most failed), or None."""
+    seen, failed = frames["seen"], frames["unreadable"]
+    if not seen:
+        return None
+    first = f" (first: {unreadable[0]['name']}: {unreadable[0]['error']})" if unreadable else ""
+    if not frames["processed"]:
+        return f"no frame could be scored: all {seen} failed{first}"
+    if failed > MOST_FAILED * seen:
+        return f"most frames failed: {failed} of {seen}{first}"
+    return None
+
+
+def _open(source: FrameSource | str | int, cfg: DetectConfig) -> FrameSource:
+    if isinstance(source, FrameSource):
+        return source
+    return open_source(source, max_frames=cfg.max_frames, allow_outside_root=cfg.allow_outside_root,
+                       topic=cfg.topic)
+
+
+def _check_evaluate(cfg: DetectConfig, src: FrameSource) -> None:
+    if cfg.evaluate and not (isinstance(src, Manifest) and src.has_labels and src.has_sequences):
+        missing = "" if not isinstance(src, Manifest) else " without " + " and ".join(
+            n for n, ok in (("labels", src.has_labels), ("sequences", src.has_sequences)) if not ok)
+        raise DetectError("evaluate needs a hazard manifest with 'label' and 'sequence' columns; the input is "
+                          f"{src.describe()}{missing}")
+    if cfg.events and src.kind != "bag":
+        raise DetectError(f"--events evaluates a bag; the input is {src.describe()}")
 
 
 def detect(
@@ -232,164 +275,68 @@ def detect(
     Args:
         detector: a :class:`~gaft.deploy.detector.HazardDetector` or any object with its interface.
         source: a reader, or what :func:`gaft.deploy.sources.open_source` opens (path or camera index).
-        out_dir: output folder (created).
+        out_dir: output folder (created; an earlier run's outputs in it are removed).
         config: the run's settings.
         log: where warnings go (unreadable frames); default: stderr.
         describe_detector: what ``summary.json`` records about the detector (e.g. its bundle path).
     """
     cfg = config or DetectConfig()
-    say = log or (lambda text: print(text, file=sys.stderr))
-    src = source if isinstance(source, FrameSource) else open_source(source, max_frames=cfg.max_frames)
-    if cfg.evaluate and not (isinstance(src, Manifest) and src.has_labels and src.has_sequences):
-        src.close()
-        raise DetectError(
-            f"evaluate needs a hazard manifest with 'label' and 'sequence' columns; the input is {src.describe()}"
-            + ("" if not isinstance(src, Manifest) else
-               " without " + " and ".join(n for n, ok in (("labels", src.has_labels),
-                                                          ("sequences", src.has_sequences)) if not ok))
-        )
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    k, n = cfg.rule
-    threshold = float(detector.threshold)
-    # what the overlay and the log show: the probability at the threshold (HazardDetector's is on the logit)
-    shown = float(getattr(detector, "probability_threshold", threshold))
-    size = int(detector.input_size)
-    crop = int(getattr(detector, "crop", 448))
-    streaming = StreamingAlarm(k, n)
-    by_sequence = src.has_sequences
-    camera = src.kind == "camera"
-    final = out / CSV_NAME
-    partial = final if camera else out / f".{CSV_NAME}.partial"
-    overlays = OverlayWriter(cfg.overlay, out, fps=src.fps)
-    total = src.total if cfg.max_frames is None else min(src.total or cfg.max_frames, cfg.max_frames)
-    bar = _Progress(cfg.progress, total, src.kind)
-
-    seen = 0
-    unreadable: list[dict[str, Any]] = []
-    unreadable_count = 0
-    kept: dict[str, list[np.ndarray]] = {key: [] for key in ("probability", "above", "alarm", "sequence",
-                                                             "timestamp", "label")}
-    stopped_by = "end of input"
-    stop = threading.Event()
-    # half the cores at most: the detector's own threads need the rest (oversubscribed OpenMP threads stall)
-    workers = cfg.decode_workers or min(DECODE_WORKERS, max(1, (os.cpu_count() or 1) // 2))
-    start = time.perf_counter()
-
-    def refuse(frame: Frame, reason: str) -> None:
-        nonlocal unreadable_count
-        unreadable_count += 1
-        if len(unreadable) < LISTED_UNREADABLE:
-            unreadable.append({"frame": frame.index, "name": frame.name, "error": reason})
-        if unreadable_count <= WARNED_UNREADABLE:
-            say(f"gaft detect: skipped frame {frame.index} ({frame.name}): {reason}")
-        elif unreadable_count == WARNED_UNREADABLE + 1:
-            say("gaft detect: more unreadable frames; summary.json lists them")
-
-    handle: TextIO = partial.open("a" if camera and partial.is_file() else "w", newline="")
+    src = _open(source, cfg)
+    sinks: list[Sink] = []
     try:
-        writer = csv.writer(handle, lineterminator="\n")
-        if handle.tell() == 0:
-            writer.writerow(CSV_COLUMNS)
-        try:
-            for batch in _batches(src, cfg.batch_size, cfg.max_frames, stop, workers):
-                seen += len(batch)
-                for frame in batch:
-                    if frame.rgb is None:
-                        refuse(frame, frame.error or "unreadable")
-                frames, result, refused = _call(detector, [f for f in batch if f.rgb is not None]) \
-                    if any(f.rgb is not None for f in batch) else ([], None, [])
-                for frame, reason in refused:
-                    refuse(frame, reason)
-                if frames:
-                    prob = np.asarray(result.probability, dtype=np.float64).reshape(-1)
-                    above = np.asarray(result.alarm, dtype=bool).reshape(-1)
-                    seq = np.array([f.sequence for f in frames], dtype=str)
-                    alarm = streaming(above, seq if by_sequence else None)
-                    stamps = np.array([np.nan if f.timestamp is None else f.timestamp for f in frames])
-                    writer.writerows(
-                        (f.index, f.name, f.sequence, _fmt_time(f.timestamp), f"{p:.6f}", int(a), int(t))
-                        for f, p, a, t in zip(frames, prob, above, alarm)
-                    )
-                    handle.flush()
-                    for key, value in (("probability", prob), ("above", above), ("alarm", alarm), ("sequence", seq),
-                                       ("timestamp", stamps),
-                                       ("label", np.array([-1 if f.label is None else f.label for f in frames]))):
-                        kept[key].append(value)
-                    if overlays.mode != "none":
-                        heat = np.asarray(result.heatmap, dtype=np.float32)
-                        for i, f in enumerate(frames):
-                            overlays.write(f.index, draw_overlay(f.rgb, heat[i], float(prob[i]), bool(alarm[i]),
-                                                                 bool(above[i]), shown, size, crop))
-                bar.advance(len(batch), seen / max(time.perf_counter() - start, 1e-9))
-            if cfg.max_frames is not None and seen >= cfg.max_frames:
-                stopped_by = "max_frames"
-        except KeyboardInterrupt:
-            stopped_by = "interrupted"
-        finally:
-            stop.set()
-            bar.close()
-            overlays.close()
+        _check_evaluate(cfg, src)
+        threshold = float(detector.threshold)
+        # what overlays and logs show: the probability at the threshold (HazardDetector's is on the logit)
+        run = Run(Path(out_dir), src, *cfg.rule, threshold, float(getattr(detector, "probability_threshold",
+                                                                          threshold)),
+                  int(detector.input_size), int(getattr(detector, "crop", 448)),
+                  log or (lambda text: print(text, file=sys.stderr)))
+        sinks = _sinks(cfg, src, time.perf_counter)
+        prepare_output(run.out, keep_csv=src.kind == "camera")
+        start = time.perf_counter()
+        for sink in sinks:
+            sink.start(run)
+        seen, stopped_by = _loop(detector, src, sinks, cfg)
+        seconds = time.perf_counter() - start
+        summary = _summary(run, cfg, seen, stopped_by, seconds, describe_detector)
+        for sink in sinks:
+            merge_summary(summary, sink.finish(run))
     finally:
-        handle.close()
+        for sink in sinks:
+            sink.close()
         src.close()
-    if partial != final:
-        os.replace(partial, final)
-    seconds = time.perf_counter() - start
+    summary["failure"] = run_failure(summary["frames"], summary["unreadable"])
+    write_json(run.out / SUMMARY_NAME, summary, allow_nan=False, default=_json_default)
+    return summary
 
-    arrays = {key: np.concatenate(v) if v else np.zeros(0) for key, v in kept.items()}
-    alarm_all = arrays["alarm"].astype(bool)
-    onsets = alarm_onsets(alarm_all, arrays["sequence"] if by_sequence and len(alarm_all) else None)
-    processed = int(len(alarm_all))
-    summary: dict[str, Any] = {
+
+def _summary(run: Run, cfg: DetectConfig, seen: int, stopped_by: str, seconds: float,
+             describe_detector: dict[str, Any] | None) -> dict[str, Any]:
+    """The summary's parts the loop knows; the sinks add theirs."""
+    src = run.source
+    return {
         "input": {"kind": src.kind, "description": src.describe()},
-        "detector": {"threshold": threshold, "probability_threshold": shown, "input_size": size, "crop": crop,
-                     **(describe_detector or {})},
-        "alarm": {"rule": f"{k}/{n}", "k": k, "n": n,
-                  "window": "restarts where the sequence changes" if by_sequence else "over the whole input"},
+        "detector": {"threshold": run.threshold, "probability_threshold": run.shown, "input_size": run.input_size,
+                     "crop": run.crop, **(describe_detector or {})},
+        "alarm": {"rule": f"{run.k}/{run.n}", "k": run.k, "n": run.n,
+                  "window": "restarts where the sequence changes" if run.by_sequence else "over the whole input"},
         "batch_size": cfg.batch_size,
-        "frames": {"seen": seen, "processed": processed, "unreadable": unreadable_count,
-                   "above_threshold": int(arrays["above"].astype(bool).sum()), "in_alarm": int(alarm_all.sum()),
-                   "alarm_onsets": int(onsets.sum())},
-        "unreadable": unreadable,
+        "frames": {"seen": seen},
         "stopped_by": stopped_by,
         "seconds": seconds,
         "frames_per_second": seen / seconds if seconds > 0 else None,
-        "files": {"detections": str(final), **({"overlays": str(overlays.path)} if overlays.mode != "none" else {})},
+        "files": {},
     }
-    if unreadable_count > len(unreadable):
-        summary["unreadable_listed"] = len(unreadable)
-    if cfg.evaluate:
-        stamps = arrays["timestamp"].astype(np.float64)
-        timed = bool(len(stamps)) and bool(np.isfinite(stamps).all())  # seconds need every frame's timestamp
-        report = evaluate_events(arrays["above"].astype(bool), arrays["label"].astype(np.int64),
-                                 arrays["sequence"].astype(str), stamps if timed else None, k, n)
-        events = {
-            "alarm": f"{k}/{n}",
-            "threshold": threshold,
-            "probability_threshold": shown,
-            "frames_evaluated": processed,
-            "unreadable_frames_left_out": unreadable_count,
-            "timestamps": timed,
-            "definitions": "gaft.evaluation.events: a failure sequence has a positive frame; it is detected when "
-                           "the alarm is on at or before its last positive (pre-intervention) frame; lead = frames "
-                           "(seconds) from the first alarm to that frame; a false alarm is an alarm onset on a "
-                           "sequence without positives",
-            **report.to_dict(),
-        }
-        write_json(out / EVENTS_NAME, events)
-        summary["events"] = {key: events[key] for key in ("events", "detected", "event_recall", "mean_lead_frames",
-                                                           "mean_lead_seconds", "false_alarms", "false_alarms_per_1k",
-                                                           "false_alarms_per_minute")}
-        summary["files"]["events"] = str(out / EVENTS_NAME)
-    write_json(out / SUMMARY_NAME, summary, allow_nan=False, default=_json_default)
-    return summary
 
 
 def _json_default(value: Any) -> Any:
     if isinstance(value, np.generic):
         return value.item()
     raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
+def _show(value, digits: int) -> str:
+    return "n/a" if value is None else f"{value:.{digits}f}"
 
 
 def format_summary(summary: dict[str, Any]) -> str:
@@ -402,16 +349,16 @@ def format_summary(summary: dict[str, Any]) -> str:
         f"  alarm {summary['alarm']['rule']} at probability {summary['detector']['probability_threshold']:.4f}: "
         f"{f['above_threshold']} frames above, {f['in_alarm']} in alarm, {f['alarm_onsets']} alarm onsets",
     ]
+    rule = summary["detector"].get("threshold_rule")
+    if rule:
+        lines.append(f"  threshold rule: {rule}")
     ev = summary.get("events")
     if ev:
-        def show(value, digits):
-            return "n/a" if value is None else f"{value:.{digits}f}"
-
         lines.append(f"  events: {ev['detected']}/{ev['events']} failure sequences alarmed before the intervention "
-                     f"(recall {show(ev['event_recall'], 3)}), mean lead {show(ev['mean_lead_frames'], 1)} frames"
+                     f"(recall {_show(ev['event_recall'], 3)}), mean lead {_show(ev['mean_lead_frames'], 1)} frames"
                      + (f" / {ev['mean_lead_seconds']:.2f} s" if ev.get("mean_lead_seconds") is not None else ""))
         lines.append(f"  false alarms on normal sequences: {ev['false_alarms']} "
-                     f"({show(ev['false_alarms_per_1k'], 2)} per 1,000 frames"
+                     f"({_show(ev['false_alarms_per_1k'], 2)} per 1,000 frames"
                      + (f", {ev['false_alarms_per_minute']:.2f} per minute)"
                         if ev.get("false_alarms_per_minute") is not None else ")"))
     lines.append("  " + ", ".join(f"{k}: {v}" for k, v in summary["files"].items()))

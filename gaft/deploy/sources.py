@@ -1,9 +1,10 @@
-"""Where ``gaft detect`` reads frames: an image folder, a video file, a gaft manifest or a camera.
+"""Where ``gaft detect`` reads frames: an image folder, a video file, a gaft manifest, a camera or a robot log.
 
-:func:`open_source` picks the reader from the input: an integer is a camera index; a folder with a
-``manifest.csv`` or a ``.csv`` file is a gaft manifest; any other folder is an image folder; any other file
-is a video. Every reader yields :class:`Frame` records in input order; a frame that cannot be read is still
-yielded, with ``rgb=None`` and the reason in ``error``, so the caller counts and skips it and the run goes on.
+:func:`open_source` picks the reader from the input: an integer is a camera index; with a ``topic`` the
+input is a ROS 1 or ROS 2 bag (:mod:`gaft.deploy.bag_source`); a folder with a ``manifest.csv`` or a
+``.csv`` file is a gaft manifest; any other folder is an image folder; any other file is a video. Every
+reader yields :class:`Frame` records in input order; a frame that cannot be read is still yielded, with
+``rgb=None`` and the reason in ``error``, so the caller counts and skips it and the run goes on.
 
 - **Image folder**: the image files directly in the folder (``.png .jpg .jpeg .bmp .tif .tiff .webp``),
   in natural order (``f2.png`` before ``f10.png``); no timestamps.
@@ -15,9 +16,15 @@ yielded, with ``rgb=None`` and the reason in ``error``, so the caller counts and
   [,sequence][,frame_id][,timestamp]``) or an RGB-D traversal set (``rgb,depth[,sequence][,timestamp]``),
   paths relative to the manifest's folder. ``sequence``, ``timestamp`` (seconds), ``label`` and
   ``frame_id`` are read where present; rows in file order. A missing or unreadable image is an unreadable
-  frame, not an error.
+  frame, not an error. A path that leaves the manifest's folder (absolute, ``..``, a symlink out) is
+  refused before any frame is read unless ``allow_outside_root`` (the rule of the training manifests,
+  :mod:`gaft.data.root`).
 - **Camera** (``VideoCapture(index)``): frames until ``max_frames`` or Ctrl-C; ``timestamp`` is the wall
   clock (seconds since the epoch) when the frame arrived.
+
+Image files are judged before they are decoded (:func:`gaft.data.image_header.peek_header`): a PNG or
+JPEG without its end marker (truncated: OpenCV would decode the part that is there and only warn
+"Premature end of JPEG file") or with a header over the pixel limit is an unreadable frame.
 """
 
 from __future__ import annotations
@@ -34,13 +41,17 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from gaft.data.image_header import MAX_PIXELS, ImageHeader, ImageHeaderError, check_header, peek_header
+from gaft.data.root import RootGuard
+from gaft.errors import UserError
+
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 MANIFEST_NAME = "manifest.csv"
 MAX_CONSECUTIVE_FAILURES = 16
 SOURCE_KINDS = ("folder", "video", "manifest", "camera")
 
 
-class SourceError(ValueError):
+class SourceError(UserError, ValueError):
     """The input cannot be opened as any source (the message names it and what was expected)."""
 
 
@@ -56,6 +67,7 @@ class Frame:
     label: int | None = None  # manifest label (hazard sets)
     scenario: str = ""
     error: str | None = None  # why the frame could not be read
+    stamp_ns: int | None = None  # the exact stamp in nanoseconds (bags)
 
 
 def natural_key(name: str) -> list:
@@ -63,15 +75,25 @@ def natural_key(name: str) -> list:
     return [int(part) if part.isdigit() else part.lower() for part in re.split(r"(\d+)", name)]
 
 
-def _read_image(path: Path) -> tuple[np.ndarray | None, str | None]:
+def read_image(path: Path, max_pixels: int | None = MAX_PIXELS) -> tuple[np.ndarray | None, str | None]:
+    """RGB uint8 [H, W, 3] of an image file, or None and why it cannot be a frame (never raises)."""
     if not path.is_file():
         return None, f"file not found: {path}"
     try:
+        peek_header(path, max_pixels)  # truncated, empty or oversized PNG/JPEG: refused before decoding
         bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    except ImageHeaderError as err:
+        return None, f"cannot decode {path}: {err}"
+    except OSError as err:
+        return None, f"cannot read {path}: {err.strerror or err}"
     except cv2.error as err:  # a few codecs raise instead of returning None
         return None, f"cannot decode {path}: {err}"
     if bgr is None:
         return None, f"cannot decode {path} as an image"
+    try:  # formats without a header check (BMP, TIFF, WebP): the limit on what was decoded
+        check_header(ImageHeader("other", bgr.shape[1], bgr.shape[0], 3), max_pixels)
+    except ImageHeaderError as err:
+        return None, f"cannot decode {path}: {err}"
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), None
 
 
@@ -118,7 +140,7 @@ class ImageFolder(FrameSource):
 
     @staticmethod
     def _frame(i: int, path: Path) -> Frame:
-        rgb, error = _read_image(path)
+        rgb, error = read_image(path)
         return Frame(index=i, name=path.name, rgb=rgb, error=error)
 
     def __iter__(self) -> Iterator[Frame]:
@@ -224,11 +246,13 @@ class Manifest(FrameSource):
 
     kind = "manifest"
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, allow_outside_root: bool = False) -> None:
         path = Path(path)
         self.file = path / MANIFEST_NAME if path.is_dir() else path
         self.root = self.file.parent
         self.entries = self._read(self.file)
+        if not allow_outside_root:
+            self._confine()
         self.total = len(self.entries)
         self.has_labels = all(e.label is not None for e in self.entries)
         self.has_sequences = any(e.sequence for e in self.entries)
@@ -279,6 +303,16 @@ class Manifest(FrameSource):
             raise SourceError(f"{file}: no rows")
         return entries
 
+    def _confine(self) -> None:
+        """Refuse rows whose image lies outside the manifest's folder (one line: the first, and how many)."""
+        guard = RootGuard(self.root)
+        bad = [(e, problem) for e in self.entries if (problem := guard.problem(e.path)) is not None]
+        if bad:
+            (entry, problem), more = bad[0], len(bad) - 1
+            raise SourceError(f"{self.file}:{entry.line}: path {entry.path!r} leaves the manifest's folder: {problem}"
+                              + (f" (and {more} more row{'s' * (more > 1)})" if more else "")
+                              + "; keep the images below it, or pass --allow_outside_root true for a shared store")
+
     def describe(self) -> str:
         kind = "hazard set" if self.has_labels else "manifest"
         return f"{kind} {self.file} ({self.total} frames)"
@@ -288,7 +322,7 @@ class Manifest(FrameSource):
             yield partial(self._frame, i, e)
 
     def _frame(self, i: int, e: ManifestEntry) -> Frame:
-        rgb, error = _read_image(self.root / e.path)
+        rgb, error = read_image(self.root / e.path)
         if error is not None:
             error = f"{self.file}:{e.line}: {error}"
         return Frame(index=i, name=e.frame_id, rgb=rgb, timestamp=e.timestamp, sequence=e.sequence,
@@ -298,19 +332,33 @@ class Manifest(FrameSource):
         return (read() for read in self.readers())
 
 
-def open_source(spec: str | int | Path, max_frames: int | None = None) -> FrameSource:
-    """The reader for ``spec`` (see the module docstring for how the kind is chosen)."""
+def open_source(spec: str | int | Path, max_frames: int | None = None, allow_outside_root: bool = False,
+                topic: str | None = None) -> FrameSource:
+    """The reader for ``spec`` (see the module docstring for how the kind is chosen).
+
+    Args:
+        spec: camera index, image folder, video file, manifest (file or folder), or a bag (with ``topic``).
+        max_frames: a camera's frame count.
+        allow_outside_root: a manifest may name images outside its folder.
+        topic: the image topic of a bag (``sensor_msgs/Image`` or ``CompressedImage``).
+    """
     text = str(spec).strip()
+    if topic:
+        from gaft.deploy.bag_source import BagFrames
+
+        return BagFrames(text, topic)
     if isinstance(spec, int) or re.fullmatch(r"\d+", text):
         return Camera(int(text), max_frames=max_frames)
     path = Path(text)
     if not path.exists():
         raise SourceError(f"{path}: no such file or folder (expected an image folder, a video file, a "
-                          "manifest.csv or a camera index)")
+                          "manifest.csv, a bag with --topic, or a camera index)")
+    if path.suffix.lower() == ".bag" or (path / "metadata.yaml").is_file():
+        raise SourceError(f"{path}: a ROS bag; name its image topic with --topic (e.g. /camera/color/image_raw)")
     if path.is_dir():
-        return Manifest(path) if (path / MANIFEST_NAME).is_file() else ImageFolder(path)
+        return Manifest(path, allow_outside_root) if (path / MANIFEST_NAME).is_file() else ImageFolder(path)
     if path.suffix.lower() == ".csv":
-        return Manifest(path)
+        return Manifest(path, allow_outside_root)
     if path.suffix.lower() in IMAGE_SUFFIXES:
         raise SourceError(f"{path}: a single image; pass the folder that holds it")
     return VideoFile(path)

@@ -40,10 +40,12 @@ from typing import Any
 
 import numpy as np
 
+from gaft.errors import UserError
+
 _ALARM_RULE = re.compile(r"^\s*(\d+)\s*/\s*(\d+)\s*$")
 
 
-class AlarmRuleError(ValueError):
+class AlarmRuleError(UserError, ValueError):
     """A temporal alarm rule that is not ``k/n`` with 1 ≤ k ≤ n."""
 
 

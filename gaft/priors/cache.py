@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from gaft.errors import UserError
 from gaft.io import atomic_write, numpy_file_problem, write_json
 
 PRIOR_JSON = "prior.json"
@@ -36,7 +37,7 @@ CACHE_FORMAT = 2
 PARAMETER_KEYS = ("format", "prior", "preprocess")  # what must match to reuse a folder (``data`` may change)
 
 
-class PriorFileError(ValueError):
+class PriorFileError(UserError, ValueError):
     """One frame's npz cannot be read; the message names the file and says why."""
 
 

@@ -183,7 +183,9 @@ def test_manifest_timestamps_give_leads_and_false_alarms_in_seconds(tmp_path, ha
         rgb = cv2.cvtColor(cv2.imread(str(hazard / rows[i]["path"])), cv2.COLOR_BGR2RGB)
         # the log run alarms on its first frame (lead 1 frame, 0.25 s); the normal stretch on two frames
         planted[pixel_key(rgb)] = 0.9 if j == 0 or keep[j] in normal[10:12] else 0.1
-    detect(StandIn(planted=planted), file, tmp_path / "out", DetectConfig(evaluate=True, **QUIET))
+    # absolute paths leave the manifest's folder: allowed explicitly
+    detect(StandIn(planted=planted), file, tmp_path / "out", DetectConfig(evaluate=True, allow_outside_root=True,
+                                                                          **QUIET))
     events = json.loads((tmp_path / "out" / "events.json").read_text())
     (outcome,) = events["outcomes"]
     assert (outcome["lead_frames"], outcome["lead_seconds"]) == (1, pytest.approx(0.25))
