@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 LIGHTNING_COMMANDS = {
     "fit": "train a model from a config (Stage 1 geo-anchored adaptation)",
@@ -53,14 +54,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(__version__)
         return 0
     try:
+        _check_config_files(argv)
         return _dispatch(argv)
     except KeyboardInterrupt:
         print(f"gaft {argv[0]}: interrupted", file=sys.stderr)
         return 130
     except Exception as error:
-        from gaft.errors import user_error_in
+        from gaft.errors import config_error, user_error_in
 
-        cause = user_error_in(error)
+        cause = user_error_in(error) or config_error(error)
         if debug or cause is None:
             raise
         print(f"gaft {argv[0]}: {_describe(cause)}\n(run with --debug for the traceback)", file=sys.stderr)
@@ -80,6 +82,32 @@ def _describe(error: BaseException) -> str:
                 errno.ENOENT: "does not exist",
                 errno.EISDIR: "is a folder (expected a file)"}
     return f"{error.filename}: {expected.get(error.errno, error.strerror or str(error))}"
+
+
+def _check_config_files(argv: list[str]) -> None:
+    """Every ``--config FILE`` given is a YAML mapping; the parser would report a list or a syntax error
+    without naming the file ("Unexpected config: - a list")."""
+    import yaml
+
+    from gaft.errors import ConfigError
+
+    values = [b for a, b in zip(argv, argv[1:], strict=False) if a == "--config"]
+    values += [a.removeprefix("--config=") for a in argv if a.startswith("--config=")]
+    for value in values:
+        path = Path(value)
+        if not path.is_file():
+            continue  # a missing file is the parser's to report (it names it)
+        try:
+            loaded = yaml.safe_load(path.read_text(encoding="utf-8"))
+        except UnicodeDecodeError as err:
+            raise ConfigError(f"{path}: not UTF-8 text (byte {err.start}); a config file is YAML") from err
+        except yaml.YAMLError as err:
+            mark = getattr(err, "problem_mark", None)
+            where = f" (line {mark.line + 1})" if mark is not None else ""
+            raise ConfigError(f"{path}: not valid YAML{where}: {getattr(err, 'problem', None) or err}") from err
+        if loaded is not None and not isinstance(loaded, dict):
+            raise ConfigError(f"{path}: a config file holds a mapping of keys (key: value), this one holds a "
+                              f"{type(loaded).__name__}")
 
 
 def _dispatch(argv: list[str]) -> int:

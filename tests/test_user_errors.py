@@ -101,3 +101,122 @@ def test_a_feature_file_that_is_fine_still_runs(files):
     done = gaft("loso", "--features", "ok.npz", "--out", "fine", "--protocol.repetitions", "1", "--protocol.folds",
                 "3", "--protocol.progress", "false", "--protocol.tensorboard", "false", cwd=files)
     assert done.returncode == 0, done.stderr
+
+
+# --- one interpreter, many cases: `gaft.cli.main` per case in a single subprocess --------------------------
+# Starting Python and importing Lightning costs seconds; the point of each case (its exit status and its one
+# located line) is asserted per case all the same.
+BATCH = """
+import contextlib, io, json, sys
+from gaft.cli import main
+for argv in json.loads(sys.argv[1]):
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        try:
+            rc = main(argv)
+        except SystemExit as exc:
+            rc = exc.code
+        except BaseException as exc:  # noqa: BLE001 - reported as a traceback
+            rc = 99
+            print(f"Traceback (uncaught): {type(exc).__name__}: {exc}", file=err)
+    print(json.dumps({"rc": rc, "stderr": err.getvalue()}))
+"""
+
+MINI_FIT = """
+trainer: {accelerator: cpu, logger: false, enable_checkpointing: false, enable_progress_bar: false}
+model:
+  class_path: gaft.modules.stage1.GeoAnchoredAdaptation
+  init_args:
+    backbone: {name: tiny, img_size: 28}
+    adapter: {class_path: gaft.adapters.lora_qkv_mlp.LoRAQKVMLP, init_args: {r: 2}}
+    beta_kl: 0.05
+    lr: 0.002
+    weight_decay: 0.01
+    warmup_frac: 0.05
+data:
+  class_path: gaft.data.forent_datamodule.ForEntDataModule
+  init_args: {root: /nonexistent, prior: {class_path: gaft.priors.variants.Proximity}, batch_size: 2,
+              val_frac: 0.1, split_seed: 0}
+"""
+
+
+def run_batch(cases: dict[str, list[str]], cwd: Path) -> dict[str, dict]:
+    """``{case: {"rc": exit status, "stderr": text}}`` of every case, run in one ``python`` process."""
+    import json
+
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1", "CUDA_VISIBLE_DEVICES": "",
+           "PYTHONWARNINGS": "ignore"}
+    done = subprocess.run([sys.executable, "-c", BATCH, json.dumps(list(cases.values()))], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=300)
+    lines = [line for line in done.stdout.splitlines() if line.startswith('{"rc"')]
+    assert len(lines) == len(cases), done.stdout + done.stderr
+    return {name: json.loads(line) for name, line in zip(cases, lines, strict=True)}
+
+
+def located_line(result: dict, command: str, *where: str) -> str:
+    """The one ``gaft COMMAND:`` line of a refused case, after checking the exit status and the absence of a
+    traceback; every string of ``where`` must be on that line."""
+    err = result["stderr"]
+    assert result["rc"] == 2, err
+    assert "Traceback" not in err and 'File "' not in err and "Given value" not in err, err
+    lines = [line for line in err.splitlines() if line.startswith(f"gaft {command}")]
+    assert len(lines) == 1, err
+    for text in where:
+        assert text in lines[0], err
+    return lines[0]
+
+
+FIT_VALUES = {  # --key value → what the one line must name
+    "lr negative": (["--model.lr", "-0.002"], "model.lr", "> 0"),
+    "lr zero": (["--model.lr", "0"], "model.lr", "> 0"),
+    "beta_kl negative": (["--model.beta_kl", "-1"], "model.beta_kl", ">= 0"),
+    "LoRA r 0": (["--model.adapter.init_args.r", "0"], "model.adapter.init_args.r", ">= 1"),
+    "LoRA r -4": (["--model.adapter.init_args.r", "-4"], "model.adapter.init_args.r", "got -4"),
+    "targets typo": (["--model.adapter.init_args.targets", "[attn.qkvv]"], "model.adapter.init_args.targets",
+                     "'attn.qkvv'"),
+    "alpha_mode unknown": (["--model.adapter.init_args.alpha_mode", "relative"],
+                           "model.adapter.init_args.alpha_mode", "'relative'"),
+    "batch_size 0": (["--data.batch_size", "0"], "data.batch_size", ">= 1"),
+    "val_frac 1.5": (["--data.val_frac", "1.5"], "data.val_frac", "[0, 1)"),
+    "val_frac 1.0": (["--data.val_frac", "1.0"], "data.val_frac", "got 1.0"),
+    "img_size 100": (["--model.backbone.img_size", "100"], "model.backbone.img_size", "multiple of patch_size"),
+    "backbone vit_huge": (["--model.backbone.name", "vit_huge"], "model.backbone", "unknown backbone 'vit_huge'"),
+    "lr not a number": (["--model.lr", "abc"], "model.lr", "abc"),
+}
+
+
+@pytest.fixture(scope="module")
+def batch(tmp_path_factory):
+    """Every batched case of this file, run once."""
+    where = tmp_path_factory.mktemp("batch")
+    (where / "fit.yaml").write_text(MINI_FIT)
+    (where / "list.yaml").write_text("- just\n- a list\n")
+    (where / "x.adapter.safetensors").write_bytes(b"\x50" + bytes(7) + b'{"__metadata__": {}}' + bytes(60))
+    (where / "truncated.ckpt").write_bytes(b"PK\x03\x04\x14\x00" + bytes(200))
+    fit = ["fit", "--config", "fit.yaml"]
+    cases = {name: [*fit, *argv] for name, (argv, *_) in FIT_VALUES.items()}
+    cases["fit: adapter file as --ckpt_path"] = [*fit, "--ckpt_path", "x.adapter.safetensors"]
+    cases["fit: truncated checkpoint"] = [*fit, "--ckpt_path", "truncated.ckpt"]
+    cases["probe fit: adapter MISSING"] = ["probe", "fit", "--model.adapter", "MISSING", "--out", "p"]
+    cases["study: a list"] = ["study", "--config", "list.yaml"]
+    cases["loso: a list"] = ["loso", "--config", "list.yaml"]
+    return run_batch(cases, where)
+
+
+@pytest.mark.parametrize("case", list(FIT_VALUES))
+def test_a_config_value_out_of_range_is_one_located_line(case, batch):
+    _, key, reason = FIT_VALUES[case]
+    line = located_line(batch[case], "fit", key, reason)
+    assert line.count(key) >= 1 and "Namespace(" not in line
+
+
+def test_ckpt_path_that_is_no_checkpoint_names_its_file(batch):
+    located_line(batch["fit: adapter file as --ckpt_path"], "fit", "x.adapter.safetensors",
+                 "not a Lightning checkpoint")
+    located_line(batch["fit: truncated checkpoint"], "fit", "truncated.ckpt", "not a readable Lightning checkpoint")
+
+
+def test_a_tool_command_refusal_is_one_line(batch):
+    located_line(batch["probe fit: adapter MISSING"], "probe")
+    located_line(batch["study: a list"], "study", "list.yaml", "holds a list")
+    located_line(batch["loso: a list"], "loso", "list.yaml", "holds a list")

@@ -32,7 +32,7 @@ class LoRALinear(AdapterLayer):
     def __init__(self, base_layer: nn.Linear, r: int, scaling: float) -> None:
         super().__init__()
         if r < 1:
-            raise ValueError(f"LoRA rank must be >= 1, got {r}")
+            raise ValueError(f"LoRA rank r must be >= 1, got {r}")
         self.base_layer = base_layer
         self.r = r
         self.scaling = scaling

@@ -84,12 +84,17 @@ def run_command(name: str, module: ModuleType, argv: list[str]) -> int:
 
     from jsonargparse import ArgumentError
 
+    from gaft.errors import config_error
+
     parser = build_parser(name, module)
+    parsed = None
     try:
-        cfg = parser.instantiate_classes(parser.parse_args(argv))  # dataclass groups, class_path values → objects
+        parsed = parser.parse_args(argv)
+        cfg = parser.instantiate_classes(parsed)  # dataclass groups, class_path values → objects
     except (ArgumentError, ValueError, TypeError) as err:
-        # a value the parser or a constructor refused: the message names the key; the traceback adds nothing
-        print(f"gaft {name}: {err}\nRun 'gaft {name} --help' for the options.", file=sys.stderr)
+        # a value the parser or a constructor refused: one line with its key (not jsonargparse's dump)
+        located = config_error(err, parsed.as_dict() if parsed is not None else None)
+        print(f"gaft {name}: {located or err}\nRun 'gaft {name} --help' for the options.", file=sys.stderr)
         return 2
     verbs: dict[str, Verb] | None = getattr(module, "VERBS", None)
     if verbs:

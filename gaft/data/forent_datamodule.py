@@ -205,6 +205,8 @@ class ForEntDataModule(pl.LightningDataModule):
         super().__init__()
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if not 0.0 <= val_frac < 1.0:  # refused here, before the manifest is read (split_by_sequence checks too)
+            raise ValueError(f"val_frac must be in [0, 1), got {val_frac}")
         self.root, self.prior, self.prior_cache = root, prior, prior_cache
         self.batch_size, self.val_frac, self.split_seed = int(batch_size), float(val_frac), int(split_seed)
         self.shuffle_seed, self.num_workers = shuffle_seed, int(num_workers)

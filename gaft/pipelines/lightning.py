@@ -19,7 +19,7 @@ import torch
 from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.cli import LightningCLI, SaveConfigCallback
 
-from gaft.errors import UserError
+from gaft.errors import UserError, config_error
 from gaft.io import atomic_write
 from gaft.modules.extractor import HazardFeatureExtractor
 from gaft.modules.precision import effective_precision
@@ -34,6 +34,10 @@ RESUME_FREE = {"num_workers", "pin_memory", "preview_every_n_steps", "preview_fr
 
 class ResumeMismatchError(UserError, ValueError):
     """``--ckpt_path`` names a checkpoint of a fit with other settings."""
+
+
+class CheckpointFileError(UserError, ValueError):
+    """``--ckpt_path`` names a file that is not a readable Lightning checkpoint (truncated, an adapter file)."""
 
 
 class SaveConfig(SaveConfigCallback):
@@ -61,6 +65,21 @@ class GaftCLI(LightningCLI):
         kwargs.setdefault("save_config_kwargs", {"overwrite": True})
         kwargs.setdefault("save_config_callback", SaveConfig)
         super().__init__(*args, **kwargs)
+
+    # a refused value is one located line (gaft.errors.config_error), not jsonargparse's dump --------
+    def init_parser(self, **kwargs: Any):
+        kwargs.setdefault("exit_on_error", False)  # parse errors reach the CLI boundary as exceptions
+        return super().init_parser(**kwargs)
+
+    def instantiate_classes(self) -> None:
+        try:
+            super().instantiate_classes()
+        except (ValueError, TypeError) as err:
+            config = self.config.get(self.subcommand) if self.subcommand else self.config
+            located = config_error(err, config.as_dict() if config is not None else None)
+            if located is None:
+                raise
+            raise located from err
 
     def add_arguments_to_parser(self, parser) -> None:
         parser.add_argument("--allow_changed_settings", type=bool, default=False,
@@ -153,11 +172,21 @@ class RecordConfig(Callback):
 
 
 def _recorded_config(path: Path) -> dict[str, Any] | None:
+    with open(path, "rb") as handle:
+        start = handle.read(9)
+    if path.name.endswith(".safetensors") or start[8:9] == b"{":  # safetensors: u64 header length, then JSON
+        raise CheckpointFileError(f"{path}: a safetensors file (an adapter?), not a Lightning checkpoint; --ckpt_path "
+                                  "takes a .ckpt written by gaft fit (an adapter is evaluated by gaft test "
+                                  "--model.adapter FILE)")
     try:
         checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # a truncated or foreign file: say so instead of a pickle traceback
-        raise ResumeMismatchError(f"{path}: not a readable Lightning checkpoint ({type(err).__name__}: {err})") \
-            from err
+    except Exception as err:  # a truncated or foreign file: say so in one line instead of a pickle traceback
+        first = str(err).strip().splitlines()[0] if str(err).strip() else ""
+        detail = f" ({first})" if first and len(first) <= 120 and "weights_only" not in first else ""
+        raise CheckpointFileError(f"{path}: not a readable Lightning checkpoint, truncated or another kind of "
+                                  f"file{detail}; --ckpt_path takes a .ckpt written by gaft fit") from err
+    if not isinstance(checkpoint, dict):
+        raise CheckpointFileError(f"{path}: not a Lightning checkpoint (it holds a {type(checkpoint).__name__})")
     return (checkpoint.get("gaft") or {}).get("config")
 
 
