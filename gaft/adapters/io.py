@@ -22,7 +22,6 @@ from __future__ import annotations
 import json
 import os
 from collections.abc import Mapping
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +30,7 @@ from safetensors.torch import load as load_safetensors_bytes
 from safetensors.torch import save as save_safetensors_bytes
 
 from gaft.adapters.base import Adapter
-from gaft.backbone import PRESETS, BackboneConfig
+from gaft.backbone import BackboneConfig, BackboneIdentity
 from gaft.errors import UserError
 from gaft.io import atomic_write
 from gaft.records import differences
@@ -39,7 +38,6 @@ from gaft.records import differences
 FORMAT = "gaft-adapter"
 VERSION = 1
 METADATA_KEY = "gaft"
-ARCHITECTURE_KEYS = ("patch_size", "embed_dim", "depth", "num_heads", "img_size")
 
 
 class AdapterMismatchError(UserError, ValueError):
@@ -52,16 +50,9 @@ def json_path(path: str | os.PathLike) -> Path:
 
 
 def backbone_record(config: BackboneConfig, weights_sha256: str | None = None) -> dict[str, Any]:
-    """What identifies a backbone: preset, weights file, sha256 of its values, resolved architecture."""
-    if config.name not in PRESETS:
-        raise ValueError(f"unknown backbone {config.name!r}; known backbones: {', '.join(sorted(PRESETS))}")
-    sizes = {**PRESETS[config.name], **{k: v for k, v in asdict(config).items() if k in ARCHITECTURE_KEYS and v}}
-    return {
-        "name": config.name,
-        "weights": Path(config.weights).name if config.weights else None,
-        "weights_sha256": weights_sha256 if weights_sha256 is not None else config.weights_hash(),
-        "architecture": {key: sizes[key] for key in ARCHITECTURE_KEYS},
-    }
+    """What identifies a backbone: preset, weights file, sha256 of its values, resolved architecture
+    (:meth:`gaft.backbone.BackboneIdentity.record`, the one owner of that record)."""
+    return BackboneIdentity.of(config, weights_sha256).record()
 
 
 def save_adapter(

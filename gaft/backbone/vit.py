@@ -18,12 +18,27 @@ every token before the first patch counts in ``num_prefix_tokens``.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from gaft.backbone.pos_embed import (
+    POS_EMBED_INTERPOLATIONS,
+    RELEASE_INTERPOLATE_OFFSET,
+    PosEmbedCache,
+    resize_pos_embed,
+    square_grid,
+)
+
+__all__ = [
+    "POS_EMBED_INTERPOLATIONS",
+    "RELEASE_INTERPOLATE_OFFSET",
+    "BackboneOutput",
+    "VisionTransformer",
+    "resize_pos_embed",
+]
 
 
 @dataclass
@@ -43,58 +58,6 @@ class BackboneOutput:
     patches: Tensor
     attentions: list[Tensor] | None
     num_prefix_tokens: int
-
-
-POS_EMBED_INTERPOLATIONS = ("release", "size")
-RELEASE_INTERPOLATE_OFFSET = 0.1  # DINOv2's ``interpolate_offset`` (plain models of the release)
-
-
-def resize_pos_embed(
-    pos_embed: Tensor,
-    grid: tuple[int, int],
-    source_grid: tuple[int, int] | None = None,
-    *,
-    interpolation: str = "size",
-    antialias: bool = False,
-) -> Tensor:
-    """Resize a position embedding ``[1, 1 + h*w, D]`` from ``source_grid`` to ``grid`` (bicubic).
-
-    ``source_grid`` defaults to the square grid implied by the entry count. The CLS entry is kept as it
-    is. Interpolation runs in float32 because bicubic resampling in half precision shifts the embeddings.
-
-    Args:
-        interpolation: how the sampling positions are set:
-            ``size``: ``F.interpolate(size=grid)``, source row ``(i + 0.5)·h0/h − 0.5`` (transformers, timm);
-            ``release``: the DINOv2 release's rule for its plain models,
-            ``F.interpolate(scale_factor=((h + 0.1)/h0, (w + 0.1)/w0))``: the output size is still ``grid``
-            but the sampling uses the offset scale, source row ``(i + 0.5)·h0/(h + 0.1) − 0.5``.
-        antialias: ``F.interpolate``'s antialias (timm and the release's register models use it).
-    """
-    if interpolation not in POS_EMBED_INTERPOLATIONS:
-        raise ValueError(
-            f"unknown position-embedding interpolation {interpolation!r}; expected one of "
-            f"{', '.join(POS_EMBED_INTERPOLATIONS)}"
-        )
-    prefix, patch = pos_embed[:, :1], pos_embed[:, 1:]
-    count, dim = patch.shape[1], patch.shape[2]
-    if source_grid is None:
-        side = math.isqrt(count)
-        if side * side != count:
-            raise ValueError(f"position embedding has {count} patch entries, not a square grid; cannot resize")
-        source_grid = (side, side)
-    grid = (int(grid[0]), int(grid[1]))
-    if tuple(source_grid) == grid:
-        return pos_embed
-    patch = patch.reshape(1, *source_grid, dim).permute(0, 3, 1, 2).float()  # [1, D, h0, w0]
-    if interpolation == "release":
-        scale = tuple((g + RELEASE_INTERPOLATE_OFFSET) / s for g, s in zip(grid, source_grid))
-        patch = F.interpolate(patch, scale_factor=scale, mode="bicubic", align_corners=False, antialias=antialias)
-        if tuple(patch.shape[-2:]) != grid:  # floor(s·(g + 0.1)/s) = g unless rounding goes badly wrong
-            raise RuntimeError(f"release interpolation gave grid {tuple(patch.shape[-2:])}, expected {grid}")
-    else:
-        patch = F.interpolate(patch, size=grid, mode="bicubic", align_corners=False, antialias=antialias)
-    patch = patch.to(pos_embed.dtype).permute(0, 2, 3, 1).reshape(1, grid[0] * grid[1], dim)
-    return torch.cat([prefix, patch], dim=1)
 
 
 class PatchEmbed(nn.Module):
@@ -182,13 +145,15 @@ class VisionTransformer(nn.Module):
     """DINOv2 ViT, optionally with register tokens. Defaults are ViT-S/14 at 224 px (16×16 patches, 257 tokens).
 
     Args:
-        img_size: working input size; the position embedding is stored for this grid.
+        img_size: working input size (any multiple of the patch runs; see :meth:`pos_embed_for`).
         patch_size, embed_dim, depth, num_heads, mlp_ratio: architecture.
         layerscale_init: initial LayerScale value (DINOv2 trains with 1e-5).
         eps: LayerNorm epsilon.
         num_register_tokens: register tokens after CLS (4 in the release's ``_reg`` models).
-        pos_embed_interpolation, pos_embed_antialias: how the position grid is resized, at load time
-            (to ``img_size``) and for inputs of another size (see :func:`resize_pos_embed`).
+        pos_embed_interpolation, pos_embed_antialias: how the stored position grid is resampled for an
+            input grid other than its own (see :func:`resize_pos_embed`), the weights format's rule.
+        pos_embed_grid: the stored position grid (rows, cols), the weights' own (37×37 in the release);
+            ``None`` = the working grid of ``img_size``.
     """
 
     def __init__(
@@ -204,6 +169,7 @@ class VisionTransformer(nn.Module):
         num_register_tokens: int = 0,
         pos_embed_interpolation: str = "size",
         pos_embed_antialias: bool = False,
+        pos_embed_grid: tuple[int, int] | list[int] | None = None,
     ) -> None:
         super().__init__()
         if img_size % patch_size:
@@ -225,9 +191,12 @@ class VisionTransformer(nn.Module):
         self.pos_embed_antialias = bool(pos_embed_antialias)
         side = img_size // patch_size
         self._grid = (side, side)
+        self._pos_grid = (side, side) if pos_embed_grid is None else (int(pos_embed_grid[0]), int(pos_embed_grid[1]))
+        self._pos_cache = PosEmbedCache()
+        self.fixed_grid: tuple[int, int] | None = None  # set by fix_grid: other input grids are refused
 
         self.cls_token = nn.Parameter(torch.zeros(1, 1, embed_dim))
-        self.pos_embed = nn.Parameter(torch.zeros(1, 1 + side * side, embed_dim))
+        self.pos_embed = nn.Parameter(torch.zeros(1, 1 + self._pos_grid[0] * self._pos_grid[1], embed_dim))
         # registers take no position embedding; absent (not empty) without registers, as in the release
         self.register_tokens = (
             nn.Parameter(torch.zeros(1, num_register_tokens, embed_dim)) if num_register_tokens else None
@@ -258,6 +227,45 @@ class VisionTransformer(nn.Module):
         return self._grid
 
     @property
+    def pos_embed_grid(self) -> tuple[int, int]:
+        """Grid (rows, cols) of the stored position embedding: the weights' own, resampled per input grid."""
+        return self._pos_grid
+
+    def pos_embed_for(self, rows: int, cols: int) -> Tensor:
+        """Position embedding ``[1, 1 + rows*cols, D]`` for a patch grid, resampled from the stored grid.
+
+        The rule is the weights format's (``pos_embed_interpolation``, ``pos_embed_antialias``); the result
+        is cached per grid while the stored embedding is unchanged, and differentiable when it must be.
+        A fixed-size export (ONNX, bundles) takes its grid's embedding from here.
+        """
+        return self._pos_cache.get(self.pos_embed, (int(rows), int(cols)), self._pos_grid,
+                                   self.pos_embed_interpolation, self.pos_embed_antialias)
+
+    def fix_grid(self, grid: tuple[int, int] | None) -> None:
+        """Accept inputs of this patch grid only (``None``: any); another size is refused, never run silently.
+
+        A fixed-size graph (ONNX) is traced at one grid: the embedding it bakes in is that grid's.
+        """
+        self.fixed_grid = None if grid is None else (int(grid[0]), int(grid[1]))
+
+    def _apply(self, fn, *args, **kwargs):  # .to(), .half(), .cuda(): the cached grids follow the parameters
+        self._pos_cache.clear()
+        return super()._apply(fn, *args, **kwargs)
+
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
+                              error_msgs) -> None:
+        """A stored position grid of another size is adopted (an older file saved at its working grid)."""
+        self._pos_cache.clear()
+        incoming = state_dict.get(prefix + "pos_embed")
+        if (isinstance(incoming, Tensor) and incoming.ndim == 3 and incoming.shape != self.pos_embed.shape
+                and incoming.shape[-1] == self.embed_dim and square_grid(incoming.shape[1] - 1) is not None):
+            self._pos_grid = square_grid(incoming.shape[1] - 1)
+            old = self.pos_embed
+            self.pos_embed = nn.Parameter(old.new_empty(incoming.shape), requires_grad=old.requires_grad)
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
+                                      error_msgs)
+
+    @property
     def num_patches(self) -> int:
         return self._grid[0] * self._grid[1]
 
@@ -278,11 +286,11 @@ class VisionTransformer(nn.Module):
         if H % self.patch_size or W % self.patch_size:
             raise ValueError(f"input {H}x{W} is not a multiple of the patch size {self.patch_size}")
         grid = (H // self.patch_size, W // self.patch_size)
-        pos = self.pos_embed
-        if grid != self._grid:
-            pos = resize_pos_embed(
-                pos, grid, self._grid, interpolation=self.pos_embed_interpolation, antialias=self.pos_embed_antialias
-            )
+        if self.fixed_grid is not None and grid != self.fixed_grid:
+            rows, cols = self.fixed_grid
+            raise ValueError(f"this backbone is fixed to a {rows}x{cols} patch grid ({rows * self.patch_size}x"
+                             f"{cols * self.patch_size} px); got {H}x{W}: resize the input to that size")
+        pos = self.pos_embed_for(*grid)
         patches = self.patch_embed(x)
         cls = self.cls_token.expand(x.shape[0], -1, -1)
         tokens = torch.cat([cls, patches], dim=1) + pos

@@ -15,7 +15,8 @@ idea). Accepted layouts:
   ``attention.o_proj`` (transformers 5).
 
 Each layout's own code resizes the 37×37 position grid its own way; :func:`pos_embed_rule` names that
-way and is the default at load time (see :func:`gaft.backbone.vit.resize_pos_embed`).
+way, and the backbone keeps the stored grid and resamples it per input size by that rule
+(:mod:`gaft.backbone.pos_embed`). A name instead of a path is resolved by :mod:`gaft.backbone.resolve`.
 
 Files: ``.pth``/``.pt``/``.bin`` (``torch.load(weights_only=True)``, ``state_dict``/``model`` wrappers
 unwrapped), ``.safetensors``, or a Hugging Face directory (``config.json`` + ``model.safetensors`` or
@@ -34,7 +35,7 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
-from gaft.backbone.vit import resize_pos_embed
+from gaft.backbone.pos_embed import resize_pos_embed, square_grid
 from gaft.errors import UserError
 
 FORMATS = ("dinov2", "timm", "hf")
@@ -119,6 +120,16 @@ def pos_embed_rule(state_dict: Mapping[str, Tensor]) -> tuple[str, bool]:
     return _POS_EMBED_RULES.get(key, ("size", False))
 
 
+def stored_pos_grid(state_dict: Mapping[str, Tensor]) -> tuple[int, int] | None:
+    """The square position grid a state dict of any accepted layout stores (37×37 in the release), or None."""
+    sd = _strip_prefixes(state_dict)
+    pos = next((sd[k] for k in ("pos_embed", "embeddings.position_embeddings") if k in sd), None)
+    if pos is None or pos.ndim != 3:
+        return None
+    # timm's no_embed_class register models store no CLS entry: 1 + h*w is never a square
+    return square_grid(pos.shape[1]) or square_grid(pos.shape[1] - 1)
+
+
 def _strip_prefixes(state_dict: Mapping[str, Tensor]) -> dict[str, Tensor]:
     """Drop a ``module.`` (DataParallel) prefix; keep only the backbone's keys under a Hugging Face model
     prefix (``dinov2.``, ``dinov2_with_registers.``) when present (heads dropped)."""
@@ -143,7 +154,8 @@ def convert_state_dict(
 
     Args:
         state_dict: any accepted layout (see the module docstring).
-        grid_size: working patch grid; the position embedding is resized to it (bicubic, CLS kept).
+        grid_size: patch grid to resize the position embedding to (bicubic, CLS kept); ``None`` keeps
+            the stored grid.
         interpolation, antialias: the resize rule (see :func:`resize_pos_embed`); ``None`` takes the
             layout's own (:func:`pos_embed_rule`).
 
@@ -268,9 +280,10 @@ def _read_state_dict(path: Path) -> dict[str, Tensor]:
 def load_weights(model: nn.Module, weights: WeightsFile) -> str:
     """Convert ``weights`` and load them into ``model``; every parameter must be covered.
 
-    ``mask_token`` may be absent (timm). The position grid is resized with the model's
-    ``pos_embed_interpolation`` / ``pos_embed_antialias`` when it has them, else with the layout's own
-    rule. Returns the detected format. Raises :class:`WeightsFormatError` naming the first missing and
+    ``mask_token`` may be absent (timm). A position grid other than the model's stored one
+    (``pos_embed_grid``; build the model with the file's, :func:`stored_pos_grid`, to keep it) is resized
+    with the model's ``pos_embed_interpolation`` / ``pos_embed_antialias`` when it has them, else with the
+    layout's own rule. Returns the detected format. Raises :class:`WeightsFormatError` naming the first missing and
     unexpected keys, a register count that differs from the model's, or a shape mismatch.
     """
     fmt = detect_format(weights.state_dict)
@@ -282,7 +295,7 @@ def load_weights(model: nn.Module, weights: WeightsFile) -> str:
         )
     sd = convert_state_dict(
         weights.state_dict,
-        grid_size=getattr(model, "grid_size", None),
+        grid_size=getattr(model, "pos_embed_grid", None) or getattr(model, "grid_size", None),
         interpolation=getattr(model, "pos_embed_interpolation", None),
         antialias=getattr(model, "pos_embed_antialias", None),
     )

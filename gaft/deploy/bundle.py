@@ -73,7 +73,12 @@ def architecture_of(backbone: VisionTransformer) -> dict[str, Any]:
     """The constructor arguments that rebuild ``backbone``'s shapes (LayerScale values come with the weights)."""
     block = backbone.blocks[0]
     fc1 = next(m for n, m in block.named_modules() if n.endswith("fc1"))  # also inside a kept AdaptFormer branch
+    # the weights' stored position grid (37×37 in the release), resampled to the bundle's grid; recorded only
+    # where it is not the working grid, so a random backbone's record is the one written before
+    stored = tuple(getattr(backbone, "pos_embed_grid", backbone.grid_size))
+    grid = {} if stored == tuple(backbone.grid_size) else {"pos_embed_grid": list(stored)}
     return {
+        **grid,
         "img_size": int(backbone.img_size),
         "patch_size": int(backbone.patch_size),
         "embed_dim": int(backbone.embed_dim),

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from gaft.backbone.identity import BackboneIdentity
 from gaft.evaluation.evaluations import RunInfo
 from gaft.evaluation.paper import DINOV2
 
@@ -67,7 +68,8 @@ def lora_scale(record: Mapping[str, Any] | None) -> float | None:
 def _summary_backbone(info: RunInfo) -> tuple[str | None, str | None]:
     backbone = info.summary.get("backbone")
     if isinstance(backbone, Mapping):
-        return backbone.get("name"), backbone.get("weights_sha256")
+        identity = BackboneIdentity.from_record(backbone)
+        return identity.name, identity.weights_sha256
     return (backbone if isinstance(backbone, str) else None), None
 
 
@@ -80,9 +82,9 @@ def backbones(infos: Iterable[RunInfo], records: Iterable[Mapping[str, Any]] = (
     infos = list(infos)
     weights: dict[str, bool] = {}  # sha256 of the values → random init
     for record in [*(r for r in (adapter_record(i) for i in infos) if r), *records]:
-        b = record.get("backbone") or {}
-        if b.get("weights_sha256"):
-            weights[b["weights_sha256"]] = b.get("weights") is None
+        identity = BackboneIdentity.from_record(record.get("backbone"))
+        if identity.weights_sha256:
+            weights[identity.weights_sha256] = identity.random_init
     out: dict[str, Backbone] = {}
     for info in infos:
         if info.label in out:

@@ -123,19 +123,7 @@ class HazardFeatureExtractor(pl.LightningModule):
 
     def backbone_record(self) -> dict[str, Any]:
         """What the features depend on in the backbone (part of the feature-cache key)."""
-        c = self.backbone_config
-        record = {
-            "name": c.name,
-            "weights_sha256": self.weights_sha256,
-            "img_size": int(c.img_size),
-            "depth": self.backbone.depth,
-            "embed_dim": self.backbone.embed_dim,
-            "num_heads": self.backbone.num_heads,
-        }
-        if c.weights is not None:  # a weights file's grid is resized at load by a rule that changes the features
-            record["pos_embed"] = {"interpolation": self.backbone.pos_embed_interpolation,
-                                   "antialias": bool(self.backbone.pos_embed_antialias)}
-        return record
+        return self.backbone_config.identity(self.weights_sha256, self.backbone).cache_key()
 
     def setup(self, stage: str) -> None:
         if stage not in ("test", "predict"):

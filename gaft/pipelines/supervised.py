@@ -172,7 +172,7 @@ class SupervisedBaseline:
         """What the trained adapters depend on; a resumed run must match (recorded in ``protocol.json``)."""
         data = self.data
         return json.loads(json.dumps({
-            "backbone": {**asdict(self.backbone), "weights": None, "weights_sha256": self.weights_sha256},
+            "backbone": {**self.backbone.fields(), "weights": None, "weights_sha256": self.weights_sha256},
             "adapter": self.adapter_spec,
             "training": asdict(self.training),
             "trainer": {k: v for k, v in _with_precision(self.trainer_args, announce=False).items()

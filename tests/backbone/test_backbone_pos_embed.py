@@ -114,18 +114,21 @@ def test_release_checkpoint_loads_with_the_release_rule(tmp_path):
     path, sd = release_file(tmp_path)
     model = build_backbone("dinov2_vits14", weights=path, depth=1).eval()
     assert (model.pos_embed_interpolation, model.pos_embed_antialias) == ("release", False)
-    torch.testing.assert_close(model.pos_embed.detach(), release_reference(sd["pos_embed"], (16, 16)), atol=2e-5,
+    # the stored 37×37 grid is kept; the working grid is resampled from it
+    assert model.pos_embed_grid == (37, 37) and model.grid_size == (16, 16)
+    assert torch.equal(model.pos_embed.detach(), sd["pos_embed"])
+    torch.testing.assert_close(model.pos_embed_for(16, 16), release_reference(sd["pos_embed"], (16, 16)), atol=2e-5,
                                rtol=0)
-    # a non-square input is resized from the working grid by the same rule
+    # a non-square input is resampled from the stored grid by the same rule (not from the working grid)
     tokens = model.prepare_tokens(torch.zeros(1, 3, 224, 336))
     bias = model.patch_embed.proj.bias.detach()
-    expected = resize_pos_embed(model.pos_embed.detach(), (16, 24), (16, 16), interpolation="release")
-    torch.testing.assert_close(tokens[0, 1:].detach(), expected[0, 1:] + bias)
+    expected = release_reference(sd["pos_embed"], (16, 24))
+    torch.testing.assert_close(tokens[0, 1:].detach(), expected[0, 1:] + bias, atol=2e-5, rtol=0)
     # the config can ask for interpolation by size instead
     config = BackboneConfig(weights=str(path), depth=1, pos_embed_interpolation="size")
     by_size = config.build()
     assert by_size.pos_embed_interpolation == "size"
-    torch.testing.assert_close(by_size.pos_embed.detach(), resize_pos_embed(sd["pos_embed"], (16, 16)))
+    torch.testing.assert_close(by_size.pos_embed_for(16, 16), resize_pos_embed(sd["pos_embed"], (16, 16)))
 
 
 def test_default_rule_per_format(tmp_path):
@@ -148,10 +151,10 @@ def test_explicit_antialias_overrides_the_format(tmp_path):
     model = build_backbone("dinov2_vits14", weights=path, depth=1, pos_embed_antialias=True)
     assert (model.pos_embed_interpolation, model.pos_embed_antialias) == ("release", True)
     expected = resize_pos_embed(sd["pos_embed"], (16, 16), interpolation="release", antialias=True)
-    torch.testing.assert_close(model.pos_embed.detach(), expected)
+    torch.testing.assert_close(model.pos_embed_for(16, 16), expected)
     save_file({k: v for k, v in sd.items() if k != "mask_token"}, str(tmp_path / "timm.safetensors"))
     timm = build_backbone("dinov2_vits14", weights=tmp_path / "timm.safetensors", depth=1)
-    torch.testing.assert_close(timm.pos_embed.detach(), resize_pos_embed(sd["pos_embed"], (16, 16), antialias=True))
+    torch.testing.assert_close(timm.pos_embed_for(16, 16), resize_pos_embed(sd["pos_embed"], (16, 16), antialias=True))
 
 
 def test_random_backbone_resizes_by_size_and_keeps_its_hash():
@@ -166,6 +169,8 @@ def test_random_backbone_resizes_by_size_and_keeps_its_hash():
     assert BackboneConfig(name="tiny").weights_hash() == expected
     assert BackboneConfig(name="tiny", pos_embed_interpolation="release").weights_hash() != expected
     assert BackboneConfig(name="tiny", pos_embed_antialias=False).weights_hash() != expected
+    # how weights are found is no part of what they are
+    assert BackboneConfig(name="tiny", offline=True).weights_hash() == expected
 
 
 def test_config_settings_are_cli_values():

@@ -191,9 +191,11 @@ def test_register_checkpoints_from_37x37_grid(tmp_path):
     expected = resize_pos_embed(sd["pos_embed"], (16, 16), antialias=True)  # both: by size, antialiased
     release = build_backbone("tiny_reg", weights=tmp_path / "release.pth")
     assert (release.pos_embed_interpolation, release.pos_embed_antialias) == ("size", True)
-    torch.testing.assert_close(release.pos_embed.detach(), expected)
+    assert release.pos_embed_grid == (37, 37)
+    torch.testing.assert_close(release.pos_embed_for(16, 16), expected)
     timm = build_backbone("tiny_reg", weights=tmp_path / "timm.safetensors")
-    torch.testing.assert_close(timm.pos_embed[:, 1:].detach(), expected[:, 1:])
+    assert timm.pos_embed_grid == (37, 37)  # timm's no-CLS grid, a zero CLS entry inserted
+    torch.testing.assert_close(timm.pos_embed_for(16, 16)[:, 1:], expected[:, 1:])
 
 
 def test_register_count_mismatch_names_the_presets(tmp_path):

@@ -80,7 +80,7 @@ def test_hf_parity_both_attention_namings(tmp_path, naming):
 
 
 def test_hf_directory_prefix_eps_and_pos_embed_resize(tmp_path):
-    # 518 px checkpoint (37×37 position grid) run at 224: HF interpolates at run time, gaft at load time
+    # 518 px checkpoint (37×37 position grid) run at 224: both resample the stored grid at run time
     hf = hf_model(image_size=518, eps=1e-2)
     hf.config.save_pretrained(tmp_path)
     sd = {f"dinov2.{k}": v for k, v in old_hf_naming(hf.state_dict()).items()}
@@ -88,7 +88,7 @@ def test_hf_directory_prefix_eps_and_pos_embed_resize(tmp_path):
     torch.save(sd, tmp_path / "pytorch_model.bin")
     model = gaft_from(tmp_path)
     assert model.norm.eps == 1e-2 and model.blocks[1].norm2.eps == 1e-2
-    assert model.pos_embed.shape == (1, 257, 32)
+    assert model.pos_embed_grid == (37, 37) and model.pos_embed_for(16, 16).shape == (1, 257, 32)
     assert (model.pos_embed_interpolation, model.pos_embed_antialias) == ("size", False)  # as Dinov2Embeddings
     assert_parity(model, hf, torch.randn(2, 3, 224, 224))
 
@@ -132,14 +132,17 @@ def test_release_pos_embed_from_37x37_grid(tmp_path):
     sd["pos_embed"] = big
     torch.save(sd, tmp_path / "w.pth")
     model = gaft_from(tmp_path / "w.pth")
-    assert model.pos_embed.shape == (1, 257, 32)
-    assert torch.equal(model.pos_embed[:, 0], big[:, 0])
+    assert model.pos_embed.shape == (1, 1 + 37 * 37, 32) and model.pos_embed_grid == (37, 37)  # stored as given
+    working = model.pos_embed_for(*model.grid_size)
+    assert working.shape == (1, 257, 32)
+    assert torch.equal(working[:, 0], big[:, 0])
     # Meta's plain checkpoints are resized by the release's own offset rule
     assert (model.pos_embed_interpolation, model.pos_embed_antialias) == ("release", False)
-    torch.testing.assert_close(model.pos_embed.detach(), resize_pos_embed(big, (16, 16), interpolation="release"))
-    assert torch.equal(convert_state_dict(sd, grid_size=(16, 16))["pos_embed"], model.pos_embed.detach())
+    torch.testing.assert_close(working, resize_pos_embed(big, (16, 16), interpolation="release"))
+    # the same function on the same values (same process): bit-equal
+    assert torch.equal(convert_state_dict(sd, grid_size=(16, 16))["pos_embed"], working)
     by_size = gaft_from(tmp_path / "w.pth", pos_embed_interpolation="size")
-    torch.testing.assert_close(by_size.pos_embed.detach(), resize_pos_embed(big, (16, 16)))
+    torch.testing.assert_close(by_size.pos_embed_for(16, 16), resize_pos_embed(big, (16, 16)))
 
 
 def test_missing_file_names_path(tmp_path):
