@@ -76,7 +76,7 @@ def image_data(msg: object, msgtype: str) -> ImageData:
 
 
 def colour_problem(image: ImageData) -> str | None:
-    """Why ``image`` cannot be a colour image, or None; from its encoding or format only."""
+    """Why ``image`` cannot be a colour image, or None; from its encoding, format and size (no pixel data)."""
     if image.compressed:
         kind = compressed_kind(image)
         if kind in ("jpeg", "png"):
@@ -86,11 +86,11 @@ def colour_problem(image: ImageData) -> str | None:
     if image.encoding not in COLOUR_ENCODINGS:
         return (f"encoding {image.encoding!r} is not supported for colour (supported: "
                 f"{', '.join(COLOUR_ENCODINGS)}, or a JPEG/PNG CompressedImage)")
-    return _raw_size_problem(image)
+    return _raw_shape_problem(image)
 
 
 def depth_problem(image: ImageData) -> str | None:
-    """Why ``image`` cannot be a depth image, or None; from its encoding or format only."""
+    """Why ``image`` cannot be a depth image, or None; from its encoding, format and size (no pixel data)."""
     if image.compressed:
         fmt = image.encoding.lower()
         if "compresseddepth" in fmt:
@@ -108,7 +108,15 @@ def depth_problem(image: ImageData) -> str | None:
         hint = " (8-bit images are visualisations, not depth)" if image.encoding in COLOUR_ENCODINGS else ""
         return (f"encoding {image.encoding!r} is not supported for depth{hint} (supported: 16UC1 and mono16 in "
                 "millimetres, 32FC1 in metres, or a compressedDepth CompressedImage)")
-    return _raw_size_problem(image)
+    return _raw_shape_problem(image)
+
+
+def _raw_shape_problem(image: ImageData) -> str | None:
+    """An empty size: the topic cannot carry images. Short data is one corrupt message (:func:`_raw_size_problem`),
+    found when it is decoded, so that the import counts it instead of refusing the bag."""
+    if image.width <= 0 or image.height <= 0:
+        return f"image size {image.width}x{image.height} is empty"
+    return None
 
 
 def _raw_size_problem(image: ImageData) -> str | None:
