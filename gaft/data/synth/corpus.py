@@ -42,7 +42,9 @@ PAPER_NORMALS = 2817
 NORMALS_PER_SEQUENCE = 40
 TRAVERSAL_PER_SEQUENCE = 20
 
-_CORPUS_CODE = {"traversal": 1, "hazard": 2}
+# "pretrain": the label-free corpus a stand-in backbone is pretrained on (``gaft synth --preset pretrain``):
+# traversal-style RGB-D, its own scenes (its own code in every generator seed), never a benchmark frame
+_CORPUS_CODE = {"traversal": 1, "hazard": 2, "pretrain": 3}
 _KIND_CODE = {"traversal": 0, "normal": 1, "log": 2, "protrusion": 3}
 # Fast zlib level and the SUB filter: a third quicker than adaptive filtering at the same size.
 _PNG = [cv2.IMWRITE_PNG_COMPRESSION, 1] + ([cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
@@ -60,6 +62,8 @@ class SequenceSpec:
 
     @property
     def name(self) -> str:
+        if self.corpus == "pretrain":
+            return f"pre{self.index:03d}"
         if self.kind == "traversal":
             return f"seq{self.index:03d}"
         if self.kind == "normal":
@@ -104,6 +108,11 @@ def traversal_plan(n_frames: int, min_sequences: int = 3) -> list[SequenceSpec]:
         raise ValueError(f"traversal needs at least {min_sequences} frames, got {n_frames}")
     n_seq = max(min_sequences, int(round(n_frames / TRAVERSAL_PER_SEQUENCE)))
     return [SequenceSpec("traversal", "traversal", i, n) for i, n in enumerate(_split(n_frames, n_seq))]
+
+
+def pretrain_plan(n_frames: int) -> list[SequenceSpec]:
+    """The pretraining corpus: traversal-style sequences of about 20 frames, drawn apart from the benchmark."""
+    return [SequenceSpec("pretrain", "traversal", s.index, s.n_frames) for s in traversal_plan(n_frames)]
 
 
 def hazard_plan(scale: float, seed: int) -> list[SequenceSpec]:
@@ -219,6 +228,21 @@ def _traversal_scene(spec: SequenceSpec, rng: np.random.Generator):
     return scene, poses
 
 
+def _pretrain_scene(spec: SequenceSpec, rng: np.random.Generator):
+    """A traversal walk past the kinds of objects a robot meets, so depth teaches what stands out of the ground.
+
+    Light logs and dark stumps lie beside the path (and logs across it beyond the clear stretch) in the
+    traversal's neutral light: the geometry of both hazard morphologies, never their scenario styles.
+    """
+    scene, poses = _traversal_scene(spec, rng)
+    path_end = float(poses["x"].max())
+    extra = layout.forest(rng, scene.ground, scene.session, 0.0, path_end, path_end + 0.9, clutter=0.5,
+                          light_logs_off_path=int(rng.poisson(2.0)), dark_stumps_off_path=int(rng.poisson(2.5)))
+    scene = Scene(ground=scene.ground, cones=concat_cones([scene.cones, extra.cones]), ellipsoids=scene.ellipsoids,
+                  session=scene.session)
+    return scene, poses
+
+
 def _hazard_scene(spec: SequenceSpec, rng: np.random.Generator):
     ground = layout.make_ground(rng, max_slope_deg=5.0)
     session, density = layout.make_session(rng, spec.kind)
@@ -276,8 +300,8 @@ def render_sequence(out_dir: str | Path, spec: SequenceSpec, seed: int, resume: 
     out = Path(out_dir)
     rng = spec.rng(seed)
     rows: dict[str, list] = {"manifest": [], "ground_truth": [], "boxes": []}
-    if spec.corpus == "traversal":
-        scene, poses = _traversal_scene(spec, rng)
+    if spec.corpus in ("traversal", "pretrain"):
+        scene, poses = (_traversal_scene if spec.corpus == "traversal" else _pretrain_scene)(spec, rng)
         path_shadows(scene, float(poses["x"].min()), float(poses["x"].max()))
         for j in range(spec.n_frames):
             stem = spec.frame_stem(j)
@@ -326,4 +350,4 @@ def _hull_rect(box_corners: np.ndarray, pose) -> tuple[int, int, int, int] | Non
 
 
 __all__ = ["HAZARD_CAMERA", "TRAVERSAL_CAMERA", "SequenceSpec", "build_tables", "corners", "hazard_counts",
-           "hazard_plan", "render_sequence", "sense_depth", "traversal_plan"]
+           "hazard_plan", "pretrain_plan", "render_sequence", "sense_depth", "traversal_plan"]

@@ -23,6 +23,7 @@ from gaft.data.synth.corpus import (
     build_tables,
     hazard_counts,
     hazard_plan,
+    pretrain_plan,
     render_sequence,
     traversal_plan,
     write_png,
@@ -34,6 +35,9 @@ PRESETS = {
     "paper": {"traversal_frames": 3000, "scale": 1.0},
     "small": {"traversal_frames": 300, "scale": 0.2},
     "tiny": {"traversal_frames": 24, "scale": 0.06},
+    # the label-free RGB-D corpus of `gaft pretrain` (docs/method.md §15): its own scenes, no hazard set
+    "pretrain": {"traversal_frames": 480, "scale": 0.2, "corpus": "pretrain"},
+    "pretrain_tiny": {"traversal_frames": 24, "scale": 0.06, "corpus": "pretrain"},
 }
 TRAVERSAL_HEADER = ("rgb", "depth", "sequence")
 GROUND_TRUTH_HEADER = ("rgb", "sequence", "height", "pitch", "roll", "nx", "ny", "nz", "offset")
@@ -49,20 +53,27 @@ def settings_for(preset: str = "tiny", seed: int = 0, scale: float | None = None
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; expected one of {', '.join(PRESETS)}")
     base = PRESETS[preset]
-    return {"preset": preset, "seed": int(seed), "scale": float(base["scale"] if scale is None else scale),
-            "traversal_frames": int(base["traversal_frames"] if traversal_frames is None else traversal_frames),
-            "version": VERSION}
+    settings = {"preset": preset, "seed": int(seed), "scale": float(base["scale"] if scale is None else scale),
+                "traversal_frames": int(base["traversal_frames"] if traversal_frames is None else traversal_frames),
+                "version": VERSION}
+    if "corpus" in base:  # only the pretraining presets carry it, so the benchmark's settings are unchanged
+        settings["corpus"] = base["corpus"]
+    return settings
 
 
 def plan(settings: dict) -> list[SequenceSpec]:
-    """All sequences to render, traversal first, then the hazard runs and normal traversals."""
+    """All sequences to render, traversal first, then the hazard runs and normal traversals (none for pretraining)."""
+    if settings.get("corpus") == "pretrain":
+        return pretrain_plan(settings["traversal_frames"])
     return traversal_plan(settings["traversal_frames"]) + hazard_plan(settings["scale"], settings["seed"])
 
 
 def counts(settings: dict) -> dict:
     """Frame counts of each corpus (without rendering), as recorded in synth.json."""
     seqs = plan(settings)
-    trav = [s for s in seqs if s.corpus == "traversal"]
+    trav = [s for s in seqs if s.corpus in ("traversal", "pretrain")]
+    if settings.get("corpus") == "pretrain":
+        return {"traversal": {"frames": sum(s.n_frames for s in trav), "sequences": len(trav)}}
     hz = hazard_counts(settings["scale"])
     for name in ("log", "protrusion"):
         hz[name]["frames_per_run"] = [s.n_frames for s in seqs if s.kind == name]
@@ -107,7 +118,8 @@ def _worker(args) -> tuple[SequenceSpec, dict]:
     return spec, render_sequence(out, spec, seed)
 
 
-def generate(out_dir: str | os.PathLike, preset: Literal["paper", "small", "tiny"] = "small", seed: int = 0,
+def generate(out_dir: str | os.PathLike,
+             preset: Literal["paper", "small", "tiny", "pretrain", "pretrain_tiny"] = "small", seed: int = 0,
              scale: float | None = None, workers: int = 1, preview: int = 0, progress: bool = True,
              traversal_frames: int | None = None, overwrite: bool = False) -> dict:
     """Generate the synthetic forest benchmark into ``out_dir`` and return its synth.json content.
@@ -117,8 +129,9 @@ def generate(out_dir: str | os.PathLike, preset: Literal["paper", "small", "tiny
 
     Args:
         out_dir: output folder (created; must be empty or hold this dataset).
-        preset: ``paper`` (3,000 traversal frames + the paper's hazard counts), ``small`` (the demo) or
-            ``tiny`` (unit tests); see ``PRESETS``.
+        preset: ``paper`` (3,000 traversal frames + the paper's hazard counts), ``small`` (the demo),
+            ``tiny`` (unit tests), or ``pretrain`` / ``pretrain_tiny``: the RGB-D pretraining corpus of
+            ``gaft pretrain`` alone (its own scenes, no hazard set); see ``PRESETS``.
         seed: dataset seed.
         scale: factor on the paper's hazard counts (default: the preset's).
         workers: worker processes.
@@ -134,7 +147,8 @@ def generate(out_dir: str | os.PathLike, preset: Literal["paper", "small", "tiny
         if preview:
             write_previews(out, preview)
         return finished
-    for sub in ("traversal/rgb", "traversal/depth", "hazard/images"):
+    pretrain = settings.get("corpus") == "pretrain"
+    for sub in ("traversal/rgb", "traversal/depth") + (() if pretrain else ("hazard/images",)):
         (out / sub).mkdir(parents=True, exist_ok=True)
     atomic_write(out / _PENDING, json.dumps(settings, indent=2))
 
@@ -169,7 +183,9 @@ def generate(out_dir: str | os.PathLike, preset: Literal["paper", "small", "tiny
     _write_tables(out, specs, results)
     meta = dict(settings)
     meta["counts"] = counts(settings)
-    meta["cameras"] = {"traversal": _camera_json(TRAVERSAL_CAMERA, depth=True), "hazard": _camera_json(HAZARD_CAMERA)}
+    meta["cameras"] = {"traversal": _camera_json(TRAVERSAL_CAMERA, depth=True)}
+    if not pretrain:
+        meta["cameras"]["hazard"] = _camera_json(HAZARD_CAMERA)
     meta["elapsed_s"] = round(elapsed, 2)
     meta["frames_per_s"] = round(total / max(elapsed, 1e-9), 2)
     atomic_write(out / "synth.json", json.dumps(meta, indent=2))
@@ -210,13 +226,15 @@ def _camera_json(cam, depth: bool = False) -> dict:
 
 
 def _write_tables(out: Path, specs: list[SequenceSpec], results: dict) -> None:
-    trav = [results[s] for s in specs if s.corpus == "traversal"]
+    trav = [results[s] for s in specs if s.corpus in ("traversal", "pretrain")]
     haz = [results[s] for s in specs if s.corpus == "hazard"]
     t = out / "traversal"
     atomic_write(t / "manifest.csv", _csv_text(TRAVERSAL_HEADER, [r for res in trav for r in res["manifest"]]))
     atomic_write(t / "ground_truth.csv",
                  _csv_text(GROUND_TRUTH_HEADER, [r for res in trav for r in res["ground_truth"]]))
     atomic_write(t / "camera.json", json.dumps(_camera_json(TRAVERSAL_CAMERA, depth=True), indent=2))
+    if not haz:  # a pretraining corpus: RGB-D only
+        return
     h = out / "hazard"
     atomic_write(h / "manifest.csv", _csv_text(HAZARD_HEADER, [r for res in haz for r in res["manifest"]]))
     atomic_write(h / "boxes.csv", _csv_text(BOXES_HEADER, [r for res in haz for r in res["boxes"]]))
@@ -273,6 +291,8 @@ def write_previews(out: str | os.PathLike, n: int, tile_width: int = 240) -> dic
         path = out / "traversal_preview.png"
         write_png(path, _sheet(tiles, 4))
         written["traversal"] = path
+    if not (out / "hazard" / "manifest.csv").is_file():
+        return written
     haz = _read_csv(out / "hazard" / "manifest.csv")
     boxes = {r["frame_id"]: r for r in _read_csv(out / "hazard" / "boxes.csv")}
     # Show both scenarios and normals: a third of the tiles each.
