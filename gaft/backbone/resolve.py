@@ -40,6 +40,7 @@ RELEASE_NAMES = tuple(HF_IDS)
 OFFLINE_ENVS = ("GAFT_OFFLINE", "HF_HUB_OFFLINE")
 _HUB_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+$")
 _HF_FILES = ("model.safetensors", "pytorch_model.bin")
+_FILE_SUFFIXES = (".pth", ".pt", ".bin", ".ckpt", ".safetensors")  # a missing file, never a hub id
 
 
 class WeightsNotFoundError(UserError, FileNotFoundError):
@@ -99,7 +100,7 @@ def _resolve(text: str, *, offline: bool, progress: bool) -> ResolvedWeights:
         return ResolvedWeights(path, "path", path.name)
     if text in RELEASE_NAMES:
         return _release(text, offline=offline, progress=progress)
-    if _HUB_ID.match(text) and not text.startswith((".", "~")):
+    if _HUB_ID.match(text) and not text.startswith((".", "~")) and path.suffix.lower() not in _FILE_SUFFIXES:
         return _hf_id(text, offline=offline)
     known = ", ".join(RELEASE_NAMES)
     raise WeightsNotFoundError(f"backbone weights not found: {path} is no file, and {text!r} is neither a release "
@@ -161,5 +162,6 @@ def _hf_id(repo_id: str, *, offline: bool) -> ResolvedWeights:
             except EntryNotFoundError:
                 continue
     except Exception as exc:  # repository missing, no network, HTTP errors: huggingface_hub's own messages
-        raise WeightsNotFoundError(f"backbone weights {repo_id!r} from the Hugging Face hub: {exc}") from None
+        raise WeightsNotFoundError(f"backbone weights {repo_id!r}: no such path, and from the Hugging Face hub: "
+                                   f"{exc}") from None
     raise WeightsNotFoundError(f"Hugging Face repository {repo_id!r} holds neither {' nor '.join(_HF_FILES)}")
