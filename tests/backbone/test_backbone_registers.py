@@ -128,6 +128,15 @@ def test_hf_registers_parity(tmp_path):
     assert_hf_parity(model, hf, torch.randn(2, 3, 224, 224))
 
 
+def test_hf_registers_features_at_other_sizes(tmp_path):
+    # transformers resamples the stored 37×37 grid per input (by size, antialiased); gaft the same
+    hf = hf_registers_model(image_size=518)
+    save_file({k: v.contiguous() for k, v in hf.state_dict().items()}, str(tmp_path / "w.safetensors"))
+    model = build_backbone("tiny_reg", weights=tmp_path / "w.safetensors").eval()
+    for size in ((448, 448), (280, 420)):
+        assert_hf_parity(model, hf, torch.randn(1, 3, *size))
+
+
 def test_hf_registers_directory_518_grid_antialiased(tmp_path):
     # a 518 px checkpoint run at 224: transformers resizes by size with antialias, gaft at load the same way
     hf = hf_registers_model(image_size=518, eps=1e-2)
@@ -164,6 +173,7 @@ def test_release_registers_round_trip(tmp_path):
     loaded = build_backbone("tiny_reg", weights=tmp_path / "dinov2_tiny_reg4_pretrain.pth").eval()
     x = torch.randn(2, 3, 224, 224)
     with torch.no_grad():
+        # the same layout, values and forward in the same process: a rerun, so bit-equal
         for a, b in ((loaded(x), model(x)), (loaded(x, return_attention=True), model(x, return_attention=True))):
             torch.testing.assert_close(a.cls, b.cls, atol=0, rtol=0)
             torch.testing.assert_close(a.patches, b.patches, atol=0, rtol=0)
@@ -179,8 +189,10 @@ def test_timm_registers_round_trip(tmp_path):
     assert torch.equal(loaded.pos_embed[:, :1], torch.zeros(1, 1, 32))  # timm folded it into cls_token
     x = torch.randn(2, 3, 224, 224)
     with torch.no_grad():
-        torch.testing.assert_close(loaded(x).cls, model(x).cls, atol=0, rtol=0)
-        torch.testing.assert_close(loaded(x).patches, model(x).patches, atol=0, rtol=0)
+        # timm's layout folds the CLS position into cls_token: another code path than the native model, so
+        # within 1e-5 of the features' scale (the reproducibility contract promises bits only for reruns)
+        for got, ref in ((loaded(x).cls, model(x).cls), (loaded(x).patches, model(x).patches)):
+            assert (got - ref).abs().max() <= 1e-5 * ref.std()
 
 
 def test_register_checkpoints_from_37x37_grid(tmp_path):

@@ -93,6 +93,16 @@ def test_hf_directory_prefix_eps_and_pos_embed_resize(tmp_path):
     assert_parity(model, hf, torch.randn(2, 3, 224, 224))
 
 
+def test_hf_features_at_other_sizes(tmp_path):
+    # built at 224 from a 518 px checkpoint, run at other sizes: transformers resamples its stored 37×37 grid
+    # per input, and so does gaft (not the 16×16 working grid)
+    hf = hf_model(image_size=518)
+    save_file({k: v.contiguous() for k, v in hf.state_dict().items()}, str(tmp_path / "w.safetensors"))
+    model = gaft_from(tmp_path / "w.safetensors")
+    for size in ((448, 448), (224, 308)):
+        assert_parity(model, hf, torch.randn(1, 3, *size))
+
+
 def randomised_tiny(seed: int = 0):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RandomInitWarning)
@@ -111,6 +121,7 @@ def test_release_layout_round_trip(tmp_path):
     loaded = gaft_from(tmp_path / "dinov2_tiny_pretrain.pth")
     x = torch.randn(2, 3, 224, 224)
     with torch.no_grad():
+        # the same layout, values and forward in the same process: a rerun, so bit-equal
         torch.testing.assert_close(loaded(x).patches, model(x).patches, atol=0, rtol=0)
         assert torch.equal(loaded.mask_token, model.mask_token)
 
@@ -123,7 +134,10 @@ def test_timm_layout_round_trip(tmp_path):
     loaded = gaft_from(tmp_path / "timm.safetensors")
     x = torch.randn(1, 3, 224, 224)
     with torch.no_grad():
-        torch.testing.assert_close(loaded(x).cls, model(x).cls, atol=0, rtol=0)
+        # a converted file against the native model: two code paths, so within 1e-5 of the features' scale
+        # (the reproducibility contract promises bits only for reruns of one computation)
+        ref = model(x).cls
+        assert (loaded(x).cls - ref).abs().max() <= 1e-5 * ref.std()
 
 
 def test_release_pos_embed_from_37x37_grid(tmp_path):
