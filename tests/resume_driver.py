@@ -1,8 +1,10 @@
 """A Stage 1 fit in its own process, for the resume tests: ``python resume_driver.py ROOT OUT EPOCHS [KILL] [CKPT]``.
 
-``KILL`` is ``step:N`` (SIGKILL at the start of the Nth training batch, after the checkpoint of step N-1) or
-``epoch:N`` (SIGKILL at the start of epoch N); a checkpoint is written after every step, and ``last.ckpt``
-is what a resume reads. At the end the process writes ``OUT/result.pt``: global step and adapter state.
+``KILL`` is ``step:N`` (SIGKILL at the start of the Nth training batch, after the checkpoint of step N-1),
+``epoch:N`` (SIGKILL at the start of epoch N) or ``saved:N`` (SIGKILL just after ``last.ckpt`` of step N is
+written, before anything else runs: the window between a checkpoint and what follows it); a checkpoint is
+written after every step, and ``last.ckpt`` is what a resume reads. At the end the process writes
+``OUT/result.pt``: global step and adapter state.
 """
 
 from __future__ import annotations
@@ -36,6 +38,17 @@ class Kill(Callback):
             os.kill(os.getpid(), signal.SIGKILL)
 
 
+def _kill_after_saving(step: int) -> None:
+    save = AdapterCheckpoint._save_checkpoint
+
+    def save_then_kill(self, trainer, filepath: str) -> None:
+        save(self, trainer, filepath)
+        if os.path.basename(filepath) == "last.ckpt" and trainer.global_step == step:
+            os.kill(os.getpid(), signal.SIGKILL)
+
+    AdapterCheckpoint._save_checkpoint = save_then_kill
+
+
 def main(root: str, out: str, epochs: int, kill: str | None, ckpt: str | None) -> None:
     warnings.filterwarnings("ignore")
     torch.set_num_threads(1)
@@ -48,6 +61,8 @@ def main(root: str, out: str, epochs: int, kill: str | None, ckpt: str | None) -
     if kill:
         what, at = kill.split(":")
         callbacks.append(Kill(what, int(at)))
+        if what == "saved":
+            _kill_after_saving(int(at))
     trainer = pl.Trainer(accelerator="cpu", max_epochs=epochs, logger=False, enable_progress_bar=False,
                          enable_model_summary=False, num_sanity_val_steps=0, callbacks=callbacks,
                          default_root_dir=out)

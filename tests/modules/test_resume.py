@@ -76,3 +76,38 @@ def test_the_data_position_saved_at_an_epoch_end_skips_nothing_of_the_next_epoch
     sampler = fresh.train_dataloader().sampler
     sampler.set_epoch(1)  # what Lightning does when the resumed fit starts epoch 1
     assert len(list(sampler)) == 10
+
+
+def _adapter(path: Path) -> tuple[int, dict]:
+    """(recorded global step, tensors) of an adapter file pair."""
+    import json
+
+    from safetensors.torch import load_file
+
+    record = json.loads(path.with_suffix(".json").read_text())
+    return record["training"]["global_step"], load_file(str(path))
+
+
+def test_no_adapter_is_older_than_its_checkpoint_after_a_kill_or_a_resume(traversal, uninterrupted, tmp_path):
+    final = 2 * 4
+    # killed just after the final last.ckpt: its adapter was written before it, in the same save
+    assert _fit(traversal, tmp_path, kill=f"saved:{final}") == -9
+    step, tensors = _adapter(tmp_path / "last.adapter.safetensors")
+    assert step == final
+    for key, value in uninterrupted["adapter"].items():
+        assert torch.equal(tensors[key], value), key
+    # the state an older gaft left (the issue's reproduction): last.ckpt of the final step beside the adapter
+    # of step 2; the resumed fit finds training finished and must still rewrite it from last.ckpt's weights
+    for suffix in (".safetensors", ".json"):
+        (tmp_path / f"stepstep=2.adapter{suffix}").replace(tmp_path / f"last.adapter{suffix}")
+    assert _adapter(tmp_path / "last.adapter.safetensors")[0] == 2
+    assert _fit(traversal, tmp_path, ckpt=tmp_path / "last.ckpt") == 0
+    step, tensors = _adapter(tmp_path / "last.adapter.safetensors")
+    assert step == final
+    for key, value in uninterrupted["adapter"].items():
+        assert torch.equal(tensors[key], value), key  # the same bytes the uninterrupted fit exported
+    assert not (tmp_path / "stepstep=2.adapter.safetensors").exists()  # a checkpoint without adapter keeps none
+    for checkpoint in tmp_path.glob("*.ckpt"):  # every adapter now names its own checkpoint's step
+        adapter = checkpoint.with_name(checkpoint.stem + ".adapter.safetensors")
+        if adapter.exists():
+            assert _adapter(adapter)[0] == torch.load(checkpoint, weights_only=True)["global_step"], adapter
