@@ -185,6 +185,17 @@ FIT_VALUES = {  # --key value → what the one line must name
 }
 
 
+def _adapter_without_json(path: Path) -> None:
+    from gaft.adapters import LoRAQKV
+    from gaft.adapters.io import json_path, save_adapter
+    from gaft.backbone import BackboneConfig
+
+    backbone, adapter = BackboneConfig(name="tiny", img_size=28), LoRAQKV(r=2)
+    adapter.inject(backbone.build())
+    save_adapter(path, adapter, backbone, training={"global_step": 1})
+    json_path(path).unlink()
+
+
 @pytest.fixture(scope="module")
 def batch(tmp_path_factory):
     """Every batched case of this file, run once."""
@@ -193,11 +204,15 @@ def batch(tmp_path_factory):
     (where / "list.yaml").write_text("- just\n- a list\n")
     (where / "x.adapter.safetensors").write_bytes(b"\x50" + bytes(7) + b'{"__metadata__": {}}' + bytes(60))
     (where / "truncated.ckpt").write_bytes(b"PK\x03\x04\x14\x00" + bytes(200))
+    _adapter_without_json(where / "ad.safetensors")
     fit = ["fit", "--config", "fit.yaml"]
     cases = {name: [*fit, *argv] for name, (argv, *_) in FIT_VALUES.items()}
     cases["fit: adapter file as --ckpt_path"] = [*fit, "--ckpt_path", "x.adapter.safetensors"]
     cases["fit: truncated checkpoint"] = [*fit, "--ckpt_path", "truncated.ckpt"]
     cases["probe fit: adapter MISSING"] = ["probe", "fit", "--model.adapter", "MISSING", "--out", "p"]
+    cases["test: adapter without its JSON"] = ["test", "--config", str(REPO / "configs/probe/gaft.yaml"),
+                                               "--data.root", "/nonexistent", "--model.backbone.name", "tiny",
+                                               "--model.adapter", "ad.safetensors", "--model.method", "x"]
     cases["study: a list"] = ["study", "--config", "list.yaml"]
     cases["loso: a list"] = ["loso", "--config", "list.yaml"]
     return run_batch(cases, where)
@@ -220,3 +235,7 @@ def test_a_tool_command_refusal_is_one_line(batch):
     located_line(batch["probe fit: adapter MISSING"], "probe")
     located_line(batch["study: a list"], "study", "list.yaml", "holds a list")
     located_line(batch["loso: a list"], "loso", "list.yaml", "holds a list")
+
+
+def test_an_adapter_without_its_json_record_is_refused(batch):
+    located_line(batch["test: adapter without its JSON"], "test", "ad.json", "--allow_adapter_without_json")

@@ -40,6 +40,10 @@ class CheckpointFileError(UserError, ValueError):
     """``--ckpt_path`` names a file that is not a readable Lightning checkpoint (truncated, an adapter file)."""
 
 
+class AdapterRecordError(UserError, ValueError):
+    """``--model.adapter`` names an adapter file without its JSON record beside it."""
+
+
 class SaveConfig(SaveConfigCallback):
     """``config.yaml`` of the run: in the log folder, or in ``model.out_dir`` for a Stage 2 evaluation.
 
@@ -85,6 +89,9 @@ class GaftCLI(LightningCLI):
         parser.add_argument("--allow_changed_settings", type=bool, default=False,
                             help="resume (--ckpt_path) although model or data settings differ from the checkpoint's; "
                                  "the values given here win")
+        parser.add_argument("--allow_adapter_without_json", type=bool, default=False,
+                            help="evaluate an adapter file whose JSON record (NAME.json) is missing, trusting the "
+                                 "record in its safetensors header")
         hook = getattr(self.model_class, "link_cli_arguments", None)
         if callable(hook):
             hook(parser)
@@ -94,6 +101,8 @@ class GaftCLI(LightningCLI):
         super().parse_arguments(parser, args)
         self._requested = None
         sub = self.config.get("subcommand")
+        if sub is not None and not self.config[sub].get("allow_adapter_without_json"):
+            _check_adapter_records(self.config[sub].get("model"))
         if sub != "fit":
             return
         config = self.config[sub]
@@ -188,6 +197,25 @@ def _recorded_config(path: Path) -> dict[str, Any] | None:
     if not isinstance(checkpoint, dict):
         raise CheckpointFileError(f"{path}: not a Lightning checkpoint (it holds a {type(checkpoint).__name__})")
     return (checkpoint.get("gaft") or {}).get("config")
+
+
+def _check_adapter_records(model: Any) -> None:
+    """Every adapter file the model config names has its JSON record beside it (docs/method.md §14 D9.14).
+
+    The record says what the adapter was trained on; Stage 2 compares it with the run's backbone and the
+    study's provenance reads it, so a file whose record was lost (a copy of the ``.safetensors`` alone, a
+    deleted ``.json``) is refused unless ``--allow_adapter_without_json`` trusts its header's copy.
+    """
+    from gaft.adapters.io import json_path
+
+    if not hasattr(model, "get"):
+        return
+    args = model.get("init_args") or model  # a class_path node, or the arguments themselves
+    adapter = args.get("adapter") if hasattr(args, "get") else None
+    if isinstance(adapter, str) and Path(adapter).is_file() and not json_path(adapter).is_file():
+        raise AdapterRecordError(f"{json_path(adapter)}: missing, the JSON record of the adapter file {adapter} "
+                                 "(what it was trained on); copy it beside the .safetensors, or pass "
+                                 "--allow_adapter_without_json true to trust the record in the file's header")
 
 
 def _checked(config: dict[str, Any]) -> dict[str, Any]:
