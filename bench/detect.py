@@ -1,6 +1,6 @@
-"""Detector throughput: bare backbone vs the exported bundle (eager, rollout included) vs the ONNX bundle.
+"""Detector throughput: bare backbone vs the exported bundle (eager, rollout included) vs fp32 and int8 ONNX.
 
-    python bench/detect.py [--batch 1 8] [--iters 5] [--threads N] [--device cuda] [--smoke]
+    python bench/detect.py [--batch 1 8] [--iters 5] [--threads N] [--device cuda] [--exporter torchscript] [--smoke]
 
 A bundle of a random ViT-S/14 with a random, non-zero ``lora_qkv_mlp`` adapter (merged at export) and a
 random probe is exported through ``gaft export``'s pipeline into a temporary folder, then for each batch
@@ -12,11 +12,15 @@ size, on uint8 camera frames (480×640, bottom-centre crop 448 → 224 px):
 - (c) the ONNX bundle in ONNX Runtime (``detector.onnx``: the same, preprocessing inside the graph),
   with as many intra-op threads as torch uses;
 - (d) ``gaft detect`` on an image folder of these frames as PNGs (decode and CSV included, no overlays;
-  :func:`bench_detect_folder`).
+  :func:`bench_detect_folder`);
+- (e) the int8 graph (``detector.int8.onnx``: ONNX Runtime dynamic quantization of MatMul/Gemm, as
+  ``gaft export --quantize int8`` writes it) in ONNX Runtime, with its max |Δlogit| against the fp32 graph
+  and the share of frames whose decision at the bundle's threshold differs, on the bench frames.
 
-Images/s per case; the ratios of time per image (b/a, c/b, and d/b once there) are printed last.
-Targets: b/a ≤ 1.2, c/b ≤ 1.0, rate(d) ≥ 0.85 × rate(b). ``--device cuda`` adds (a) and (b) on the GPU.
-``--smoke`` runs the tiny backbone on a few small frames in seconds (for CI).
+Images/s per case and the model sizes; the ratios of time per image (b/a, c/b, d/b, and the int8 speed-up
+c/e) are printed last. Targets: b/a ≤ 1.2, c/b ≤ 1.0, rate(d) ≥ 0.85 × rate(b), int8 ≥ 1.3 × fp32 at batch 1.
+``--device cuda`` adds (a) and (b) on the GPU. ``--smoke`` runs the tiny backbone on a few small frames in
+seconds (for CI).
 """
 
 from __future__ import annotations
@@ -41,13 +45,19 @@ def import_seconds(module: str) -> float:
     return float(out.stdout.strip().splitlines()[-1])
 
 
-def make_bundle(folder: Path, backbone_name: str, img_size: int, input_size: tuple[int, int], onnx: bool) -> Path:
-    """A bundle of a random backbone + random LoRA (merged) + random probe, through the export pipeline."""
+def make_bundle(folder: Path, backbone_name: str, img_size: int, input_size: tuple[int, int], onnx: bool,
+                exporter: str = "torchscript") -> Path:
+    """A bundle of a random backbone + random LoRA (merged) + random probe, through the export pipeline.
+
+    With ``onnx`` also ``detector.onnx`` and ``detector.int8.onnx`` (the fp32 graph quantised as ``gaft export
+    --quantize int8`` does; the export gate needs a hazard set, so the bench measures its own agreement).
+    """
     from gaft.adapters.io import backbone_record, save_adapter
     from gaft.backbone import BackboneConfig
-    from gaft.deploy.probe_file import save_probe
     from gaft.deploy.provenance import adapter_provenance, now
+    from gaft.evaluation.deploy_probe import DeployableProbe, save_probe
     from gaft.pipelines.export import export_detector
+    from gaft.pipelines.onnx_export import quantize_int8
     from gaft.registry import ADAPTERS
 
     backbone = BackboneConfig(name=backbone_name, img_size=img_size)
@@ -58,15 +68,20 @@ def make_bundle(folder: Path, backbone_name: str, img_size: int, input_size: tup
             param.normal_(0.0, 0.02)
     adapter_file = save_adapter(folder / "adapter.safetensors", adapter, backbone)
     dim = adapter.backbone.embed_dim
-    record = {"method": "bench", "pooling": "rollout", "dim": dim, "threshold": 0.0, "threshold_by": "loso",
-              "estimate": {}, "preprocess": {"size": img_size, "crop": 448},
+    record = {"format": "gaft-probe", "version": 1, "method": "bench", "pooling": "rollout", "dim": dim,
+              "threshold": 0.0, "threshold_by": "cv", "estimate": {}, "preprocess": {"size": img_size, "crop": 448},
               "provenance": {"backbone": backbone_record(backbone), "adapter": adapter_provenance(adapter_file),
                              "hazard": None, "gaft_version": "bench", "date": now()}}
     rng = np.random.default_rng(0)
-    save_probe(folder / "probe", rng.normal(0, 0.1, dim).astype(np.float32), 0.0, record)
-    export_detector(folder / "detector", backbone, folder / "probe", adapter_file,
-                    format="onnx" if onnx else "bundle", input_size=input_size)
-    return folder / "detector"
+    probe = DeployableProbe(weight=rng.normal(0, 0.1, dim).astype(np.float32), bias=0.0, threshold=0.0,
+                            threshold_by="cv", estimate={})
+    save_probe(folder / "probe", probe, record)
+    out = folder / "detector"
+    export_detector(out, backbone, folder / "probe", adapter_file, format="onnx" if onnx else "bundle",
+                    input_size=input_size, exporter=exporter)
+    if onnx:
+        quantize_int8(out / "detector.onnx", out / "detector.int8.onnx", {})
+    return out
 
 
 def bench_detect_folder(bundle: Path, frames: np.ndarray, batch: int, iters: int) -> float | None:
@@ -106,8 +121,8 @@ def bench_detect_folder(bundle: Path, frames: np.ndarray, batch: int, iters: int
     return count / seconds
 
 
-def cpu_cases(backbone, detector, session, frames: np.ndarray, iters: int, warmup: int) -> list[float]:
-    """Images/s of (a), (b) and, with a session, (c) on one batch of uint8 frames."""
+def cpu_cases(backbone, detector, session, frames: np.ndarray, iters: int, warmup: int, int8=None) -> list[float]:
+    """Images/s of (a), (b) and, with sessions, (c) fp32 ONNX and (e) int8 ONNX on one batch of uint8 frames."""
     images = detector.preprocess(frames)
 
     def bare() -> None:
@@ -120,8 +135,18 @@ def cpu_cases(backbone, detector, session, frames: np.ndarray, iters: int, warmu
     def runtime() -> None:
         session.run(None, {"rgb": frames})
 
-    steps = [bare, eager] + ([runtime] if session is not None else [])
+    def quantised() -> None:
+        int8.run(None, {"rgb": frames})
+
+    steps = [bare, eager] + ([runtime] if session is not None else []) + ([quantised] if int8 is not None else [])
     return [len(frames) / t for t in median_times(steps, iters, warmup)]
+
+
+def int8_agreement(session, int8, frames: np.ndarray, threshold: float) -> tuple[float, float]:
+    """(max |Δlogit|, share of differing decisions) of the int8 graph against the fp32 one on ``frames``."""
+    fp32 = session.run(["logit"], {"rgb": frames})[0]
+    quant = int8.run(["logit"], {"rgb": frames})[0]
+    return float(np.abs(fp32 - quant).max()), float(np.mean((fp32 >= threshold) != (quant >= threshold)))
 
 
 def gpu_cases(backbone, detector, frames: np.ndarray, iters: int, warmup: int) -> list[float]:
@@ -146,6 +171,7 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=1)
     parser.add_argument("--threads", type=int, default=None, help="torch (and ONNX Runtime) CPU threads")
     parser.add_argument("--device", default="cpu", help="cuda adds (a) and (b) on the GPU")
+    parser.add_argument("--exporter", default="torchscript", help="ONNX exporter: torchscript, dynamo or auto")
     parser.add_argument("--smoke", action="store_true", help="tiny backbone, small frames, one iteration")
     args = parser.parse_args()
 
@@ -173,23 +199,33 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
         warnings.simplefilter("ignore", RandomInitWarning)
         start = time.perf_counter()
-        bundle = make_bundle(Path(tmp), name, img_size, frame_shape, onnx=ort is not None)
+        bundle = make_bundle(Path(tmp), name, img_size, frame_shape, onnx=ort is not None, exporter=args.exporter)
         print(f"bundle exported in {time.perf_counter() - start:.1f} s ({name}, random weights, lora_qkv_mlp merged)")
+        sizes = {p.name: p.stat().st_size / 2**20 for p in sorted(bundle.iterdir()) if p.suffix != ".json"}
+        print("model size: " + ", ".join(f"{k} {v:.2f} MiB" for k, v in sizes.items()))
         backbone = build_backbone(name, img_size=img_size).eval()
         detector = HazardDetector.load(bundle)
-        session = None
+        session = int8 = None
         if ort is not None:
             options = ort.SessionOptions()
             options.intra_op_num_threads = torch.get_num_threads()
             session = ort.InferenceSession(str(bundle / "detector.onnx"), options, providers=["CPUExecutionProvider"])
+            int8 = ort.InferenceSession(str(bundle / "detector.int8.onnx"), options,
+                                        providers=["CPUExecutionProvider"])
         rng = np.random.default_rng(0)
         print(f"{name}, {img_size} px from {frame_shape[0]}x{frame_shape[1]} uint8 frames, "
               f"{torch.get_num_threads()} CPU threads, median of {args.iters} after {args.warmup} warm-up")
         rates: dict[tuple[str, int], float] = {}
         for batch in args.batch:
             frames = rng.integers(0, 256, size=(batch, *frame_shape, 3), dtype=np.uint8)
-            for case, rate in zip("abc", cpu_cases(backbone, detector, session, frames, args.iters, args.warmup)):
+            cases = "abc" + ("e" if int8 is not None else "")
+            for case, rate in zip(cases, cpu_cases(backbone, detector, session, frames, args.iters, args.warmup,
+                                                   int8)):
                 rates[(case, batch)] = rate
+            if int8 is not None:
+                delta, changed = int8_agreement(session, int8, frames, detector.threshold)
+                print(f"batch {batch}: (e) int8 {rates[('e', batch)]:7.2f} img/s, max |Δlogit| vs fp32 {delta:.3g}, "
+                      f"{changed:.0%} of decisions differ")
             folder_rate = bench_detect_folder(bundle, frames, batch, args.iters)
             if folder_rate is not None:
                 rates[("d", batch)] = folder_rate
@@ -215,6 +251,8 @@ def main() -> None:
                 line += f"   c/b = {rates[('b', batch)] / rates[('c', batch)]:.2f}"
             if ("d", batch) in rates:
                 line += f"   d/b = {rates[('b', batch)] / rates[('d', batch)]:.2f}"
+            if ("e", batch) in rates:
+                line += f"   int8 speed-up c/e = {rates[('e', batch)] / rates[('c', batch)]:.2f} (target >= 1.3)"
             print(line)
 
 

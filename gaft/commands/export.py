@@ -4,13 +4,20 @@
         --adapter runs/gaft_qkv_mlp/version_0/checkpoints/best.adapter.safetensors \\
         --probe runs/deploy/probe --out runs/deploy/detector
     gaft export ... --format onnx --input_size [480,640]     # also detector.onnx for one camera resolution
+    gaft export ... --format onnx --input_size [480,640] --check HAZARD_DIR --quantize int8   # gated int8 graph
 
 ``OUT/detector.safetensors`` + ``OUT/detector.json`` hold the backbone with LoRA merged into its weights
 (VPT / AdaptFormer kept as modules), the probe, its threshold, the preprocessing (bottom-centre crop, area
 resize, ImageNet normalisation) and the provenance; ``gaft.deploy.HazardDetector.load(OUT)`` runs it without
 Lightning. The probe must have been fitted on the same backbone weights and adapter file (checked by
 sha256; what differs is named). ``--format onnx`` adds ``OUT/detector.onnx``: uint8 RGB [B, H, W, 3] →
-probability [B], heatmap [B, h, w], preprocessing inside the graph, batch dynamic (optional extra ``deploy``).
+probability [B], heatmap [B, h, w], logit [B], preprocessing inside the graph, batch dynamic, no Resize node
+(optional extra ``deploy``; ``--exporter auto`` tries the dynamo exporter, then the TorchScript one).
+``--check HAZARD_DIR`` runs the eager model, the bundle and every graph on a hazard set and compares max
+|Δlogit|, frame decisions, event recall, mean lead and false alarms per 1k under ``--alarm k/n``; the
+comparison goes into the bundle's provenance and a form outside ``--budget`` fails the export with
+nothing written. ``--quantize int8`` adds ``OUT/detector.int8.onnx`` (ONNX Runtime dynamic quantization of
+MatMul/Gemm), only through the gate.
 """
 
 from __future__ import annotations
@@ -22,7 +29,9 @@ HELP = "export backbone + adapter + deployable probe as one detector bundle (saf
 
 def add_arguments(parser) -> None:
     from gaft.backbone import BackboneConfig
-    from gaft.pipelines.export import EXPORT_FORMATS, ONNX_OPSET
+    from gaft.pipelines.export import EXPORT_FORMATS
+    from gaft.pipelines.export_gate import GateBudget
+    from gaft.pipelines.onnx_export import EXPORTERS, ONNX_OPSET, QUANTIZE
 
     parser.add_class_arguments(BackboneConfig, "backbone", help="the backbone the probe was fitted on")
     parser.add_argument("--adapter", type=str | None, default=None,
@@ -33,19 +42,33 @@ def add_arguments(parser) -> None:
                         help="bundle (safetensors + JSON) or onnx (the bundle plus detector.onnx)")
     parser.add_argument("--input_size", type=tuple[int, int] | None, default=None,
                         help="[H, W] of the camera frames the ONNX graph takes (required with --format onnx)")
-    parser.add_argument("--opset", type=int, default=ONNX_OPSET, help="ONNX opset")
+    parser.add_argument("--opset", type=int, default=ONNX_OPSET, help="ONNX opset (the dynamo exporter writes >= 18)")
+    parser.add_argument("--exporter", type=Literal[EXPORTERS], default="auto",
+                        help="ONNX exporter: auto (dynamo where it works, else torchscript), dynamo, torchscript")
+    parser.add_argument("--quantize", type=Literal[QUANTIZE] | None, default=None,
+                        help="int8: also detector.int8.onnx (MatMul/Gemm weights in int8); needs --check")
+    parser.add_argument("--check", type=str | None, default=None,
+                        help="hazard set folder: the export gate compares eager, bundle and graphs on it")
+    parser.add_argument("--alarm", type=str, default="1/1", help="temporal alarm rule k/n of the gate's event metrics")
+    parser.add_argument("--budget", type=GateBudget, default=GateBudget(),
+                        help="how far an exported form may stray from the eager model (--budget.max_logit_delta ...)")
 
 
 def run(cfg) -> int:
     import sys
 
     from gaft.errors import UserError
+    from gaft.evaluation.events import AlarmRuleError, parse_alarm
     from gaft.pipelines.export import export_detector
+    from gaft.pipelines.export_gate import GateBudget
 
+    budget = cfg.budget if isinstance(cfg.budget, GateBudget) else GateBudget(**dict(cfg.budget))
     try:
+        parse_alarm(cfg.alarm)
         result = export_detector(cfg.out, cfg.backbone, cfg.probe, cfg.adapter, cfg.format, cfg.input_size,
-                                 cfg.opset)
-    except (UserError, OSError) as err:
+                                 cfg.opset, quantize=cfg.quantize, check=cfg.check, alarm=cfg.alarm, budget=budget,
+                                 exporter=cfg.exporter)
+    except (UserError, AlarmRuleError, OSError) as err:
         print(f"gaft export: {err}", file=sys.stderr)
         return 2
     record = result.record
@@ -61,4 +84,12 @@ def run(cfg) -> int:
           f"{record['preprocess']['size']} px input")
     for file in result.files:
         print(f"  {file}")
+    if result.check is not None:
+        report = result.check
+        print(f"export gate on {report['set']} ({report['frames']} frames, alarm {report['alarm']}): passed")
+        for name, form in report["forms"].items():
+            print(f"  {name}: max |Δlogit| {form['max_abs_logit_delta']:.3g}, {form['decision_changes']} decisions "
+                  f"differ, event recall {form['event_recall']}, mean lead {form['mean_lead_frames']} frames, "
+                  f"{form['false_alarms_per_1k']} false alarms per 1k (eager: {report['eager']['event_recall']}, "
+                  f"{report['eager']['mean_lead_frames']}, {report['eager']['false_alarms_per_1k']})")
     return 0

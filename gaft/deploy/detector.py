@@ -32,6 +32,33 @@ import torch
 from gaft.data.preprocess import IMAGENET_MEAN, IMAGENET_STD, normalize_rgb, preprocess
 from gaft.deploy.bundle import Bundle, BundleError, build_network, read_bundle
 from gaft.deploy.network import DetectorModule, DetectorNetwork
+from gaft.errors import UserError
+
+
+class DetectorInputError(UserError, ValueError):
+    """Frames the detector cannot take (not uint8 RGB, none at all); the message says what was expected."""
+
+
+class DeviceError(UserError, ValueError):
+    """A device this torch cannot run on (``cuda`` without a GPU or a CUDA build, an unknown name)."""
+
+
+def resolve_device(device: str | torch.device) -> torch.device:
+    """``device`` as a ``torch.device`` this machine has; else a one-line :class:`DeviceError`."""
+    try:
+        resolved = torch.device(device)
+    except (RuntimeError, TypeError) as err:
+        raise DeviceError(f"--device {device!r}: not a torch device (expected cpu, cuda, cuda:N or mps)") from err
+    if resolved.type == "cuda":
+        if not torch.cuda.is_available():
+            raise DeviceError(f"--device {device}: no CUDA GPU is available to this torch "
+                              f"({'a CPU-only build' if torch.version.cuda is None else 'no device visible'}); "
+                              "use --device cpu")
+        if resolved.index is not None and resolved.index >= torch.cuda.device_count():
+            raise DeviceError(f"--device {device}: only {torch.cuda.device_count()} CUDA device(s) here")
+    if resolved.type == "mps" and not (getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()):
+        raise DeviceError(f"--device {device}: MPS is not available here; use --device cpu")
+    return resolved
 
 
 @dataclass
@@ -64,14 +91,14 @@ def _as_frames(rgb: ImageInput) -> list[np.ndarray]:
     if isinstance(rgb, np.ndarray):
         frames = [rgb] if rgb.ndim == 3 else list(rgb) if rgb.ndim == 4 else None
         if frames is None:
-            raise ValueError(f"expected uint8 RGB [H, W, 3] or [B, H, W, 3], got shape {rgb.shape}")
+            raise DetectorInputError(f"expected uint8 RGB [H, W, 3] or [B, H, W, 3], got shape {rgb.shape}")
     else:
         frames = [np.asarray(f) for f in rgb]
     if not frames:
-        raise ValueError("no frames given")
+        raise DetectorInputError("no frames given")
     for i, frame in enumerate(frames):
         if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
-            raise ValueError(f"frame {i}: expected uint8 RGB [H, W, 3], got {frame.dtype} {list(frame.shape)}")
+            raise DetectorInputError(f"frame {i}: expected uint8 RGB [H, W, 3], got {frame.dtype} {list(frame.shape)}")
     return frames
 
 
@@ -81,6 +108,9 @@ class HazardDetector:
     Attributes:
         threshold: alarm when the logit reaches it (on the logit, as the probe's threshold).
         probability_threshold: σ(threshold).
+        threshold_rule: how the threshold was chosen: ``{"rule", "scores", "target", "measured", "warning"?}``
+            (``record["probe"]["threshold_rule"]``; ``None`` for bundles of older probes);
+            :func:`gaft.deploy.bundle.describe_threshold_rule` words it in one line.
         input_size: side of the square network input (pixels); crop: largest side of the bottom-centre crop.
         grid: heatmap shape (h, w); pooling: the probe's pooling; record: the bundle's ``detector.json``.
         network: the :class:`DetectorNetwork` (normalised images → logit, heatmap).
@@ -99,6 +129,7 @@ class HazardDetector:
         self.std = np.asarray(pre["std"], dtype=np.float32)
         self.threshold = float(record["probe"]["threshold"])
         self.probability_threshold = float(record["probe"]["probability_threshold"])
+        self.threshold_rule: dict[str, Any] | None = record["probe"].get("threshold_rule")
         self.pooling = str(record["probe"]["pooling"])
         self.grid = tuple(network.grid)
         self._module: DetectorModule | None = None
@@ -111,7 +142,12 @@ class HazardDetector:
 
     @classmethod
     def load(cls, path: str | os.PathLike | Bundle, device: str | torch.device = "cpu") -> HazardDetector:
-        """Load a bundle directory (or its ``detector.safetensors``) onto ``device``."""
+        """Load a bundle directory (or its ``detector.safetensors``) onto ``device``.
+
+        Every problem is a :class:`gaft.errors.UserError` with one located line: :class:`BundleError` for the
+        files (records, schema, tensors, graph hashes), :class:`DeviceError` for a device not available here.
+        """
+        device = resolve_device(device)
         bundle = path if isinstance(path, Bundle) else read_bundle(path)
         return cls(build_network(bundle, device), bundle.record, device, bundle.source)
 
@@ -146,7 +182,10 @@ class HazardDetector:
 
     @property
     def torch_module(self) -> DetectorModule:
-        """uint8 ``[B, H, W, 3]`` → ``(probability [B], heatmap [B, h, w])``, preprocessing in torch (for ONNX)."""
+        """uint8 ``[B, H, W, 3]`` → ``(probability [B], heatmap [B, h, w])``, preprocessing in torch.
+
+        :meth:`DetectorModule.with_logit` gives the exported graph's form, ``(probability, heatmap, logit)``.
+        """
         if self._module is None:
             self._module = DetectorModule(self.network, self.input_size, self.crop, self.mean, self.std)
             self._module.to(self.device).eval()

@@ -73,15 +73,21 @@ class DetectorNetwork(nn.Module):
 class DetectorModule(nn.Module):
     """uint8 RGB ``[B, H, W, 3]`` → ``(probability [B], heatmap [B, h, w])``, preprocessing included.
 
+    With ``logit=True`` (the exported graph) it returns ``(probability, heatmap, logit [B])``: the
+    probability σ(logit) saturates to exactly 0 or 1 in float32 beyond |logit| ≈ 17, the logit does not,
+    and the alarm rule is on the logit.
+
     Args:
         network: the :class:`DetectorNetwork`.
         size: side of the network input; crop: largest side of the bottom-centre square crop.
         mean, std: the per-channel normalisation (RGB order).
+        logit: also return the logit.
     """
 
-    def __init__(self, network: DetectorNetwork, size: int, crop: int, mean, std) -> None:
+    def __init__(self, network: DetectorNetwork, size: int, crop: int, mean, std, logit: bool = False) -> None:
         super().__init__()
         self.network = network
+        self.logit = bool(logit)
         self.size = int(size)
         self.crop = int(crop)
         self.register_buffer("mean", torch.as_tensor(mean, dtype=torch.float32).reshape(1, 3, 1, 1))
@@ -109,6 +115,12 @@ class DetectorModule(nn.Module):
             x = x.clamp(0.0, 255.0)
         return (x / 255.0 - self.mean) / self.std
 
-    def forward(self, rgb: Tensor) -> tuple[Tensor, Tensor]:
+    def with_logit(self) -> DetectorModule:
+        """The same module (shared network and buffers) returning ``(probability, heatmap, logit)``."""
+        module = DetectorModule(self.network, self.size, self.crop, self.mean.flatten().tolist(),
+                                self.std.flatten().tolist(), logit=True)
+        return module.to(self.mean.device).eval()
+
+    def forward(self, rgb: Tensor) -> tuple[Tensor, ...]:
         logit, heatmap = self.network(self.images(rgb))
-        return torch.sigmoid(logit), heatmap
+        return (torch.sigmoid(logit), heatmap, logit) if self.logit else (torch.sigmoid(logit), heatmap)

@@ -8,15 +8,22 @@
    holds a plain ViT; VPT prompts and AdaptFormer branches stay as modules, recorded by their config.
 3. The bundle (:mod:`gaft.deploy.bundle`) gets the network, the probe's threshold and estimate, the
    preprocessing (size and crop of the probe's features, ImageNet statistics) and the provenance.
-   ``format="onnx"`` also writes ``detector.onnx``: uint8 RGB ``[B, H, W, 3]`` for one camera resolution
-   (``input_size``; batch dynamic) → ``probability [B]``, ``heatmap [B, h, w]``, preprocessing inside the
-   graph (:class:`gaft.deploy.network.DetectorModule`). It needs the optional extra ``deploy``.
+   ``format="onnx"`` also writes ``detector.onnx`` (:mod:`gaft.pipelines.onnx_export`): uint8 RGB
+   ``[B, H, W, 3]`` for one camera resolution (``input_size``; batch dynamic) → ``probability [B]``,
+   ``heatmap [B, h, w]``, ``logit [B]``, preprocessing inside the graph; ``quantize="int8"`` adds
+   ``detector.int8.onnx``. They need the optional extra ``deploy``.
+4. With ``check`` (a hazard set), the export gate (:mod:`gaft.pipelines.export_gate`) compares the eager
+   model, the bundle and every graph on it; the comparison goes into the record, and a form outside the
+   budgets fails the export. An int8 graph is exported only through the gate.
+5. Everything is computed and checked first (graphs into hidden temporary files in ``out``), then the
+   bundle is committed with its records last (:func:`gaft.deploy.bundle.commit_bundle`): a refused or
+   failed export leaves ``out`` as it was, a killed one never a record beside files it does not describe.
 """
 
 from __future__ import annotations
 
-import warnings
-from dataclasses import dataclass
+import secrets
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -26,25 +33,31 @@ from gaft.adapters.io import backbone_record, load_adapter
 from gaft.adapters.lora import LoRAAdapter
 from gaft.backbone import BackboneConfig
 from gaft.data.preprocess import IMAGENET_MEAN, IMAGENET_STD
-from gaft.deploy.bundle import ONNX_FILE, read_bundle, write_bundle
+from gaft.deploy.bundle import (
+    INT8_FILE,
+    ONNX_FILE,
+    RECORD_FILE,
+    WEIGHTS_FILE,
+    Bundle,
+    bundle_record,
+    bundle_tensors,
+    commit_bundle,
+    read_bundle,
+)
+from gaft.deploy.bundle import build_network as read_network
 from gaft.deploy.network import DetectorModule, DetectorNetwork
-from gaft.deploy.probe_file import ProbeFile, load_probe
 from gaft.deploy.provenance import adapter_provenance, now
-from gaft.errors import UserError
+from gaft.evaluation.deploy_probe import DeployableProbe, load_probe
 from gaft.io import file_sha256
+from gaft.pipelines.export_gate import CheckSet, GateBudget, gate_failure, run_gate
+from gaft.pipelines.onnx_export import ONNX_OPSET, QUANTIZE, ExportError, export_graph, quantize_int8, require_onnx
 from gaft.records import differences
 from gaft.version import __version__
 
 EXPORT_FORMATS = ("bundle", "onnx")
-ONNX_OPSET = 17
-ONNX_OUTPUTS = ("probability", "heatmap")
 
 
-class ExportError(UserError, ValueError):
-    """An export that cannot be made as asked (a probe for another backbone, no ONNX support, ...)."""
-
-
-def check_provenance(probe: ProbeFile, backbone: BackboneConfig, adapter_file: str | Path | None,
+def check_provenance(probe: DeployableProbe, backbone: BackboneConfig, adapter_file: str | Path | None,
                      weights_sha256: str | None = None) -> None:
     """Refuse a probe fitted on another backbone or adapter, naming every differing key."""
     recorded = probe.provenance
@@ -69,9 +82,12 @@ def check_provenance(probe: ProbeFile, backbone: BackboneConfig, adapter_file: s
                           f"{adapter}); pass the ones it was fitted on. What differs:\n  " + "\n  ".join(lines))
 
 
-def build_network(backbone: BackboneConfig, adapter_file: str | Path | None, probe: ProbeFile
-                  ) -> tuple[DetectorNetwork, dict[str, Any] | None]:
-    """The detector network (LoRA merged and unwrapped; other adapters kept) and the bundle's adapter entry."""
+def build_network(backbone: BackboneConfig, adapter_file: str | Path | None, probe: DeployableProbe,
+                  merge: bool = True) -> tuple[DetectorNetwork, dict[str, Any] | None]:
+    """The detector network (LoRA merged and unwrapped; other adapters kept) and the bundle's adapter entry.
+
+    ``merge=False`` gives the model as trained (the export gate's reference): LoRA left unmerged.
+    """
     entry = None
     if adapter_file is None:
         model = backbone.build()
@@ -80,7 +96,7 @@ def build_network(backbone: BackboneConfig, adapter_file: str | Path | None, pro
         provenance = adapter_provenance(adapter_file)
         entry = {"file": provenance["file"], "sha256": provenance["sha256"],
                  "num_parameters": provenance["num_parameters"], "kept": None, "merged": None}
-        if isinstance(adapter, LoRAAdapter):
+        if isinstance(adapter, LoRAAdapter) and merge:
             adapter.merge()
             entry["merged"] = adapter.config()
             model = adapter.remove()  # the original linears, now holding W + α·B A
@@ -92,47 +108,86 @@ def build_network(backbone: BackboneConfig, adapter_file: str | Path | None, pro
     return network.eval(), entry
 
 
-def require_onnx():
-    """``onnx``, or an :class:`ExportError` naming the optional extra that provides it."""
-    try:
-        import onnx
-    except ImportError as err:
-        raise ExportError("--format onnx needs the optional extra 'deploy' (onnx, onnxruntime): "
-                          "pip install -e '.[deploy]'") from err
-    return onnx
-
-
-def export_onnx(module: DetectorModule, path: str | Path, input_size: tuple[int, int], opset: int = ONNX_OPSET
-                ) -> dict[str, Any]:
-    """Write ``module`` as an ONNX graph for uint8 ``[B, H, W, 3]`` (batch dynamic); returns its record."""
-    onnx = require_onnx()
-    height, width = (int(v) for v in input_size)
-    if height < 1 or width < 1:
-        raise ExportError(f"input_size must be positive [H, W], got {list(input_size)}")
-    # batch 2 while tracing, so no size-1 batch dimension is specialised into the graph
-    example = torch.randint(0, 256, (2, height, width, 3), dtype=torch.uint8,
-                            generator=torch.Generator().manual_seed(0))
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation and tracer notes
-        torch.onnx.export(
-            module.eval(), (example,), str(tmp), dynamo=False, opset_version=opset,
-            input_names=["rgb"], output_names=list(ONNX_OUTPUTS),
-            dynamic_axes={"rgb": {0: "batch"}, "probability": {0: "batch"}, "heatmap": {0: "batch"}},
-        )
-    onnx.checker.check_model(str(tmp))
-    tmp.replace(path)
-    return {"file": path.name, "input": "rgb: uint8 RGB [B, H, W, 3]", "input_size": [height, width],
-            "outputs": {"probability": "[B] float32", "heatmap": "[B, h, w] float32"}, "dynamic": ["batch"],
-            "opset": int(opset), "sha256": file_sha256(path)}
-
-
 @dataclass
 class ExportResult:
     out: Path
     files: list[Path]
     record: dict[str, Any]
+    check: dict[str, Any] | None = field(default=None)
+
+
+def _refuse_request(format: str, input_size, quantize: str | None, check) -> None:
+    if format not in EXPORT_FORMATS:
+        raise ExportError(f"format must be one of {', '.join(EXPORT_FORMATS)}, got {format!r}")
+    if format == "onnx":
+        require_onnx()
+        if input_size is None:
+            raise ExportError("--format onnx needs --input_size [H, W], the camera's resolution (the graph fixes "
+                              "height and width; the batch stays dynamic)")
+    if quantize is not None:
+        if quantize not in QUANTIZE:
+            raise ExportError(f"--quantize must be one of {', '.join(QUANTIZE)}, got {quantize!r}")
+        if format != "onnx" or check is None:
+            raise ExportError("--quantize int8 needs --format onnx and --check HAZARD_SET: an int8 graph is kept "
+                              "only when the export gate shows it behaves like the trained model")
+
+
+def _bundle_parts(probe_file: DeployableProbe, backbone: BackboneConfig, weights_sha256: str | None
+                  ) -> dict[str, Any]:
+    """The bundle's record entries (adapter, probe, preprocessing, provenance) for :func:`bundle_record`."""
+    recorded = probe_file.provenance
+    pre = probe_file.record["preprocess"]
+    return {
+        "name": backbone.name,
+        "probe": {"threshold": probe_file.threshold, "threshold_by": probe_file.threshold_by,
+                  "threshold_rule": probe_file.threshold_rule, "estimate": probe_file.estimate,
+                  "method": probe_file.record.get("method")},
+        "preprocess": {"size": int(pre["size"]), "crop": int(pre["crop"]), "mean": IMAGENET_MEAN.tolist(),
+                       "std": IMAGENET_STD.tolist()},
+        "provenance": {
+            "backbone": backbone_record(backbone, weights_sha256),
+            "adapter": recorded.get("adapter"),
+            "hazard": recorded.get("hazard"),
+            "probe": {"file": probe_file.source.name, "sha256": file_sha256(probe_file.source),
+                      "method": probe_file.record.get("method"), "date": recorded.get("date"),
+                      "gaft_version": recorded.get("gaft_version")},
+            "gaft_version": __version__,
+            "date": now(),
+        },
+    }
+
+
+def _stage_graphs(network: DetectorNetwork, preprocess: dict[str, Any], out: Path, input_size, opset: int,
+                  exporter: str, quantize: str | None, staged: dict[str, Path]) -> dict[str, Any]:
+    """Export the graphs into hidden temporary files of ``out`` (``staged``: file name → temporary file)."""
+    module = DetectorModule(network, preprocess["size"], preprocess["crop"], preprocess["mean"], preprocess["std"])
+    token = secrets.token_hex(4)
+    staged[ONNX_FILE] = out / f".{ONNX_FILE}.{token}.tmp"
+    records = {"onnx": {**export_graph(module, staged[ONNX_FILE], input_size, opset, exporter), "file": ONNX_FILE}}
+    if quantize == "int8":
+        staged[INT8_FILE] = out / f".{INT8_FILE}.{token}.tmp"
+        records["onnx_int8"] = {**quantize_int8(staged[ONNX_FILE], staged[INT8_FILE], records["onnx"]),
+                                "file": INT8_FILE}
+    return records
+
+
+def _gate(check: str | Path, backbone: BackboneConfig, adapter, probe_file: DeployableProbe, tensors, record,
+          staged: dict[str, Path], graphs: dict[str, Any], alarm: str, budget: GateBudget | None) -> dict[str, Any]:
+    """Run the export gate on the staged bundle and graphs; raise when a form leaves the budgets."""
+    check_set = CheckSet.load(check)
+    for entry in graphs.values():
+        sizes = {tuple(f.shape[:2]) for f in check_set.frames} - {tuple(entry["input_size"])}
+        if sizes:
+            raise ExportError(f"--check {check}: frames of {sorted(sizes)[0][0]}x{sorted(sizes)[0][1]} px, the "
+                              f"graph takes {entry['input_size'][0]}x{entry['input_size'][1]} (--input_size)")
+    eager, _ = build_network(backbone, adapter, probe_file, merge=False)
+    rebuilt = read_network(Bundle(record=record, tensors=tensors, source=Path(RECORD_FILE)))
+    paths = {key: staged[entry["file"]] for key, entry in graphs.items()}
+    pre = record["preprocess"]
+    report = run_gate(eager, rebuilt, paths, check_set, probe_file.threshold, pre["size"], pre["crop"], alarm, budget)
+    if not report["passed"]:
+        raise ExportError(gate_failure(report))
+    return report
 
 
 def export_detector(
@@ -143,49 +198,43 @@ def export_detector(
     format: str = "bundle",
     input_size: tuple[int, int] | None = None,
     opset: int = ONNX_OPSET,
+    quantize: str | None = None,
+    check: str | Path | None = None,
+    alarm: str = "1/1",
+    budget: GateBudget | None = None,
+    exporter: str = "auto",
 ) -> ExportResult:
-    """Write the detector bundle ``out/`` (and ``out/detector.onnx`` with ``format="onnx"``); see the module doc."""
-    if format not in EXPORT_FORMATS:
-        raise ExportError(f"format must be one of {', '.join(EXPORT_FORMATS)}, got {format!r}")
-    if format == "onnx":
-        require_onnx()
-        if input_size is None:
-            raise ExportError("--format onnx needs --input_size [H, W], the camera's resolution (the graph fixes "
-                              "height and width; the batch stays dynamic)")
+    """Write the detector bundle ``out/`` (and its graphs with ``format="onnx"``); see the module docstring."""
+    _refuse_request(format, input_size, quantize, check)
     probe_file = load_probe(probe)
     weights_sha256 = backbone.weights_hash()
     check_provenance(probe_file, backbone, adapter, weights_sha256)
-    pre = probe_file.record["preprocess"]
-    if int(pre["size"]) != int(backbone.img_size):
-        raise ExportError(f"{probe_file.source}: the probe's features are {pre['size']} px, backbone.img_size is "
+    size = int(probe_file.record["preprocess"]["size"])
+    if size != int(backbone.img_size):
+        raise ExportError(f"{probe_file.source}: the probe's features are {size} px, backbone.img_size is "
                           f"{backbone.img_size}")
     network, adapter_entry = build_network(backbone, adapter, probe_file)
-    preprocess = {"size": int(pre["size"]), "crop": int(pre["crop"]), "mean": IMAGENET_MEAN.tolist(),
-                  "std": IMAGENET_STD.tolist()}
-    recorded = probe_file.provenance
-    provenance = {
-        "backbone": backbone_record(backbone, weights_sha256),
-        "adapter": recorded.get("adapter"),
-        "hazard": recorded.get("hazard"),
-        "probe": {"file": probe_file.source.name, "sha256": file_sha256(probe_file.source),
-                  "method": probe_file.record.get("method"), "date": recorded.get("date"),
-                  "gaft_version": recorded.get("gaft_version")},
-        "gaft_version": __version__,
-        "date": now(),
-    }
-    probe_entry = {"threshold": probe_file.threshold, "threshold_by": probe_file.record["threshold_by"],
-                   "estimate": probe_file.record["estimate"], "method": probe_file.record.get("method")}
+    parts = _bundle_parts(probe_file, backbone, weights_sha256)
+    tensors = bundle_tensors(network)  # refuses NaN / inf weights, naming them
     out = Path(out)
+    created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
-    extra, files = {}, []
-    onnx_path = out / ONNX_FILE
-    if format == "onnx":
-        module = DetectorModule(network, preprocess["size"], preprocess["crop"], preprocess["mean"], preprocess["std"])
-        extra["onnx"] = export_onnx(module, onnx_path, input_size, opset)
-    elif onnx_path.exists():
-        onnx_path.unlink()  # a graph of an earlier export would not match this bundle
-    write_bundle(out, network, name=backbone.name, adapter=adapter_entry, probe=probe_entry, preprocess=preprocess,
-                 provenance=provenance, extra=extra)
+    staged: dict[str, Path] = {}
+    try:
+        graphs = _stage_graphs(network, parts["preprocess"], out, input_size, opset, exporter, quantize, staged) \
+            if format == "onnx" else {}
+        record = bundle_record(network, adapter=adapter_entry, extra=graphs, **parts)
+        report = None
+        if check is not None:
+            report = _gate(check, backbone, adapter, probe_file, tensors, record, staged, graphs, alarm, budget)
+            record = bundle_record(network, adapter=adapter_entry, extra={**graphs, "check": report}, **parts)
+        commit_bundle(out, record, tensors, staged)
+    except BaseException:
+        for tmp in staged.values():
+            tmp.unlink(missing_ok=True)
+        if created and not any(out.iterdir()):
+            out.rmdir()
+        raise
     bundle = read_bundle(out)
-    files = [out / "detector.safetensors", out / "detector.json"] + ([onnx_path] if format == "onnx" else [])
-    return ExportResult(out=out, files=files, record=bundle.record)
+    files = [out / WEIGHTS_FILE, out / RECORD_FILE] + [out / g["file"] for g in graphs.values()]
+    return ExportResult(out=out, files=files, record=bundle.record, check=report)

@@ -4,11 +4,15 @@
    from the feature cache or by one predict loop (:func:`gaft.pipelines.hazard.extract_features`, the
    same entries ``gaft test`` uses); ``OUT/features_<pooling>.npz`` are written beside the probe.
 2. :func:`gaft.evaluation.deploy_probe.fit_deployable_probe` on the primary pooling with the protocol's
-   probe settings and the threshold rule ``threshold_by`` (``loso`` or ``cv``).
-3. ``OUT/probe.safetensors`` + ``OUT/probe.json`` (:mod:`gaft.deploy.probe_file`) with the folded probe,
-   the threshold and the estimate behind it, the pooling and the preprocessing, and the provenance: the
-   backbone record (preset, weights file name and sha256, architecture), the adapter file's sha256 and
-   config, the hazard manifest's fingerprint with the augmentation settings, the gaft version and the date.
+   probe settings and the threshold rule (``cv``, ``false_alarms`` or ``loso``).
+3. ``OUT/probe.safetensors`` + ``OUT/probe.json`` (:func:`gaft.evaluation.deploy_probe.save_probe`) with the
+   folded probe, the threshold, the rule and the estimate behind it, the pooling and the preprocessing, and
+   the provenance: the backbone record (preset, weights file name and sha256, architecture), the adapter
+   file's sha256 and config, the hazard manifest's fingerprint with the augmentation settings, the gaft
+   version and the date.
+
+The deployable probe itself (fit, record, files) lives in :mod:`gaft.evaluation.deploy_probe`; this
+module only wires the feature extraction to it.
 """
 
 from __future__ import annotations
@@ -20,9 +24,15 @@ from typing import Any
 import lightning.pytorch as pl
 
 from gaft.adapters.io import backbone_record
-from gaft.deploy.probe_file import save_probe
 from gaft.deploy.provenance import adapter_provenance, now
-from gaft.evaluation.deploy_probe import DeployableProbe, fit_deployable_probe
+from gaft.evaluation.deploy_probe import (
+    DEFAULT_RULE,
+    DeployableProbe,
+    ProbeFileError,
+    fit_deployable_probe,
+    probe_record,
+    save_probe,
+)
 from gaft.modules.extractor import HazardFeatureExtractor
 from gaft.pipelines.hazard import extract_features
 from gaft.version import __version__
@@ -36,24 +46,18 @@ class ProbeFitResult:
     from_cache: bool
 
 
-def probe_record(extractor: HazardFeatureExtractor, datamodule, fitted: DeployableProbe, rows: int,
-                 counts: dict[str, Any]) -> dict[str, Any]:
-    """``probe.json`` (without format and version) of a probe fitted on ``extractor``'s features."""
-    protocol = extractor.protocol
-    settings = datamodule.cache_settings()
+def origin(extractor: HazardFeatureExtractor, datamodule, table) -> dict[str, Any]:
+    """What ``probe.json`` records about the extraction: training settings, preprocessing and provenance."""
+    protocol, settings = extractor.evaluation.protocol, datamodule.cache_settings()
     return {
-        "method": extractor.method,
+        "method": extractor.evaluation.method,
         "pooling": extractor.primary_pooling,
-        "dim": fitted.dim,
-        "threshold": fitted.threshold,
-        "threshold_by": fitted.threshold_by,
-        "estimate": fitted.estimate,
         "training": {
             "probe": protocol.probe.to_dict(),
             "protocol": {"seed": int(protocol.seed), "folds": int(protocol.folds), "beta": float(protocol.beta),
                          "normal_split_by": protocol.normal_split_by},
-            "counts": counts,
-            "rows": int(rows),
+            "counts": table.counts(),
+            "rows": len(table),
         },
         "preprocess": dict(settings["preprocess"]),
         "provenance": {
@@ -67,18 +71,21 @@ def probe_record(extractor: HazardFeatureExtractor, datamodule, fitted: Deployab
     }
 
 
-def fit_probe(trainer: pl.Trainer, extractor: HazardFeatureExtractor, datamodule, out: str | Path,
-              threshold_by: str = "loso") -> ProbeFitResult | None:
+def run_probe_fit(trainer: pl.Trainer, extractor: HazardFeatureExtractor, datamodule, out: str | Path,
+                  threshold_by: str = DEFAULT_RULE, false_alarms_per_1k: float | None = None,
+                  alarm: str = "1/1") -> ProbeFitResult | None:
     """Features (cached), the deployable probe and its files in ``out``; what was written (rank 0, else ``None``)."""
     out = Path(out)
-    extractor.out_dir = out  # the feature files go beside the probe
-    extracted = extract_features(trainer, extractor, datamodule, loop="predict")
+    if out.exists() and not out.is_dir():  # before the feature extraction, not after it
+        raise ProbeFileError(f"--out {out}: is a file, not a folder")
+    if threshold_by == "false_alarms" and false_alarms_per_1k is None:
+        raise ProbeFileError("--threshold_by false_alarms needs --false_alarms_per_1k X (alarm onsets per 1,000 "
+                             "normal frames the robot may show)")
+    extracted = extract_features(trainer, extractor, datamodule, loop="predict", out_dir=out)  # beside the probe
     if not trainer.is_global_zero:
         return None
     table = extracted.tables[extractor.primary_pooling]
-    protocol = extractor.protocol
-    fitted = fit_deployable_probe(table, protocol, threshold_by)
-    record = probe_record(extractor, datamodule, fitted, len(table), table.counts())
-    p = fitted.probe
-    save_probe(out, fitted.weight, fitted.bias, record, mean=p.mean.numpy(), std=p.std.numpy())
-    return ProbeFitResult(out=out, probe=fitted, record=record, from_cache=extracted.from_cache)
+    fitted = fit_deployable_probe(table, extractor.evaluation.protocol, threshold_by, false_alarms_per_1k, alarm)
+    record = probe_record(fitted, **origin(extractor, datamodule, table))
+    save_probe(out, fitted, record)
+    return ProbeFitResult(out=out, probe=fitted, record=fitted.record, from_cache=extracted.from_cache)

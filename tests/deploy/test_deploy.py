@@ -23,13 +23,11 @@ from gaft.deploy import (
     DetectorModule,
     DetectorNetwork,
     HazardDetector,
-    load_probe,
     read_bundle,
-    save_probe,
 )
 from gaft.deploy.bundle import build_network
 from gaft.deploy.provenance import adapter_provenance, now
-from gaft.evaluation.deploy_probe import fit_deployable_probe
+from gaft.evaluation.deploy_probe import DeployableProbe, fit_deployable_probe, load_probe, save_probe
 from gaft.evaluation.features import load_features, synthetic_feature_table
 from gaft.evaluation.metrics import best_threshold
 from gaft.evaluation.protocol import ProtocolConfig, evaluate_chunk
@@ -63,7 +61,7 @@ def _fit_args(hazard: Path, out: Path, cache: Path, adapter: Path | None, *extra
         "--model.backbone.img_size", str(SIZE), "--model.method", "gaft_qkv", "--model.cache_dir", str(cache),
         "--model.protocol.probe.steps", "100", "--trainer.accelerator", "cpu",
         "--trainer.enable_progress_bar", "false", "--trainer.enable_model_summary", "false", "--out", str(out),
-        *(["--model.adapter", str(adapter)] if adapter else []), *extra,
+        *(["--model.adapter", str(adapter), "--model.run", "0"] if adapter else []), *extra,
     ]
 
 
@@ -85,6 +83,7 @@ def setup(tmp_path_factory):
 # the deployable probe ---------------------------------------------------------------------------
 
 
+@pytest.mark.filterwarnings("ignore::gaft.evaluation.deploy_probe.ThresholdScaleWarning")
 def test_loso_threshold_pools_out_of_scenario_scores_of_every_original_once():
     table = synthetic_feature_table({"log": 8, "protrusion": 7}, normals=40, variants=3, dim=16, signal="shared",
                                     seed=3)
@@ -126,7 +125,7 @@ def test_cv_threshold_scores_folds_of_whole_source_frames_and_the_probe_sees_eve
 def test_probe_files_hold_the_folded_probe_threshold_and_provenance(setup):
     probe = load_probe(setup["probe"])
     record = probe.record
-    assert record["format"] == "gaft-probe" and record["pooling"] == "rollout" and record["threshold_by"] == "loso"
+    assert record["format"] == "gaft-probe" and record["pooling"] == "rollout" and record["threshold_by"] == "cv"
     assert record["alarm"] == "logit >= threshold" and record["dim"] == 32
     prov = record["provenance"]
     assert prov["backbone"]["weights_sha256"] == BACKBONE.weights_hash()
@@ -137,24 +136,27 @@ def test_probe_files_hold_the_folded_probe_threshold_and_provenance(setup):
     # the stored probe is the deployable probe of the feature file written beside it
     table = load_features(setup["probe"] / "features_rollout.npz")
     cfg = ProtocolConfig(probe=ProbeConfig(**record["training"]["probe"]), **record["training"]["protocol"])
-    refit = fit_deployable_probe(table, cfg, "loso")
+    refit = fit_deployable_probe(table, cfg, "cv")
     np.testing.assert_allclose(probe.weight, refit.weight, atol=1e-6)
     assert probe.threshold == refit.threshold and probe.bias == pytest.approx(refit.bias, abs=1e-6)
     np.testing.assert_allclose(probe.mean, refit.probe.mean.numpy(), atol=1e-6)
 
 
-def test_probe_fit_cv_reuses_the_cached_features(setup, monkeypatch, capsys):
+def test_probe_fit_loso_reuses_the_cached_features_and_warns_about_scale(setup, monkeypatch, capsys):
     from gaft.backbone import VisionTransformer
 
     def no_forward(*args, **kwargs):
         raise AssertionError("the backbone ran although every feature is cached")
 
     monkeypatch.setattr(VisionTransformer, "forward", no_forward)
-    out = setup["base"] / "probe_cv"
+    out = setup["base"] / "probe_loso"
     assert main(_fit_args(setup["hazard"], out, setup["base"] / "cache", setup["adapter"], "--threshold_by",
-                          "cv")) == 0
-    assert "features from the cache" in capsys.readouterr().out
-    assert load_probe(out).record["threshold_by"] == "cv"
+                          "loso")) == 0
+    captured = capsys.readouterr()
+    assert "features from the cache" in captured.out
+    assert "warning: the held-out scores the threshold was chosen on spread" in captured.err
+    record = load_probe(out).record
+    assert record["threshold_by"] == "loso" and "another scale" in record["threshold_rule"]["warning"]
 
 
 # the bundle -------------------------------------------------------------------------------------
@@ -194,11 +196,13 @@ def test_merged_lora_bundle_equals_the_unmerged_adapter_model(setup):
 def _probe_for(directory: Path, backbone: BackboneConfig, adapter: Path | None, dim: int = 32) -> Path:
     """A probe record for ``backbone`` + ``adapter`` with random weights (export needs no fitting)."""
     rng = np.random.default_rng(0)
-    record = {"pooling": "rollout", "dim": dim, "threshold": 0.25, "threshold_by": "loso", "estimate": {"f2": 0.5},
-              "preprocess": {"size": backbone.img_size, "crop": 448},
+    probe = DeployableProbe(weight=rng.normal(size=dim).astype(np.float32), bias=0.1, threshold=0.25,
+                            threshold_by="cv", estimate={"f2": 0.5})
+    record = {"format": "gaft-probe", "version": 1, "pooling": "rollout", "dim": dim, "threshold": 0.25,
+              "threshold_by": "cv", "estimate": {"f2": 0.5}, "preprocess": {"size": backbone.img_size, "crop": 448},
               "provenance": {"backbone": backbone_record(backbone), "adapter": adapter_provenance(adapter),
                              "hazard": None, "gaft_version": "test", "date": now()}}
-    return save_probe(directory, rng.normal(size=dim).astype(np.float32), 0.1, record)
+    return save_probe(directory, probe, record)
 
 
 @pytest.mark.parametrize("name, init_args, kept_key", [("vpt_deep", {"num_prompts": 3}, "prompt_provider.prompts"),
@@ -293,11 +297,13 @@ def test_torch_preprocessing_matches_the_opencv_path(setup, shape):
     frames = rng.integers(0, 256, size=(3, *shape, 3), dtype=np.uint8)
     expected = np.stack([normalize_rgb(preprocess(rgb=f, size=SIZE, crop=448).rgb) for f in frames])
     got = module.images(torch.from_numpy(frames)).numpy()
-    side = min(shape)
-    if side >= SIZE:  # a downscale (integer factor 84 → 42, or not): OpenCV's own weights and rounding
-        np.testing.assert_array_equal(got, expected)
-    else:  # OpenCV enlarges in fixed point: at most one grey level off
-        assert np.abs(got - expected).max() <= 1.0 / 255.0 / 0.224 + 1e-6
+    # one grey level, normalised (the smallest std is 0.224): the reproducibility contract promises bits only
+    # for reruns of one computation; torch's matrix product and OpenCV's loops sum in other orders, so a
+    # value at a rounding boundary may land one level apart (OpenCV enlarges in fixed point: also 1 level)
+    lsb = 1.0 / 255.0 / 0.224
+    assert np.abs(got - expected).max() <= lsb + 1e-6
+    if min(shape) >= SIZE:  # a downscale: OpenCV's own weights and rounding, so off-by-one levels stay rare
+        assert np.mean(np.abs(got - expected) > 1e-6) <= 0.01
 
 
 def test_torch_module_equals_the_opencv_path_on_hazard_frames(setup):
@@ -306,8 +312,9 @@ def test_torch_module_equals_the_opencv_path_on_hazard_frames(setup):
     with torch.no_grad():
         probability, heatmap = detector.torch_module(torch.from_numpy(np.stack(frames)))
     result = detector(frames)
-    assert np.abs(probability.numpy() - result.probability).max() <= 1e-6
-    assert np.abs(heatmap.numpy() - result.heatmap).max() <= 1e-6
+    # the same network on inputs equal up to a rare grey level (above): probabilities within 1e-5, not bits
+    assert np.abs(probability.numpy() - result.probability).max() <= 1e-5
+    assert np.abs(heatmap.numpy() - result.heatmap).max() <= 1e-5
 
 
 def _onnxruntime():
@@ -321,7 +328,7 @@ def onnx_bundle(setup):
     out = setup["base"] / "detector_onnx"
     assert main(["export", "--backbone.name", "tiny", "--backbone.img_size", str(SIZE), "--adapter",
                  str(setup["adapter"]), "--probe", str(setup["probe"]), "--out", str(out), "--format", "onnx",
-                 "--input_size", "[48,64]"]) == 0
+                 "--input_size", "[48,64]", "--exporter", "torchscript"]) == 0
     return out
 
 
@@ -333,12 +340,15 @@ def test_onnx_runtime_equals_eager(setup, onnx_bundle, batch):
     assert onnx_record["input_size"] == [48, 64] and onnx_record["dynamic"] == ["batch"]
     session = ort.InferenceSession(str(onnx_bundle / onnx_record["file"]), providers=["CPUExecutionProvider"])
     rgb = np.stack(setup["frames"][3 : 3 + batch])
-    probability, heatmap = session.run(["probability", "heatmap"], {"rgb": rgb})
+    probability, heatmap, logit = session.run(["probability", "heatmap", "logit"], {"rgb": rgb})
     with torch.no_grad():
-        eager_p, eager_h = detector.torch_module(torch.from_numpy(rgb))
-    assert probability.shape == (batch,) and heatmap.shape == (batch, 3, 3)
+        eager_p, eager_h, eager_l = detector.torch_module.with_logit()(torch.from_numpy(rgb))
+    assert probability.shape == (batch,) and heatmap.shape == (batch, 3, 3) and logit.shape == (batch,)
+    # ONNX Runtime sums in another order than torch: agreement within float32 rounding, not bits
     np.testing.assert_allclose(probability, eager_p.numpy(), atol=1e-4)
     np.testing.assert_allclose(heatmap, eager_h.numpy(), atol=1e-4)
+    np.testing.assert_allclose(logit, eager_l.numpy(), atol=1e-4)
+    assert onnx_record["exporter"] == "torchscript" and "logit" in onnx_record["outputs"]
 
 
 def test_onnx_export_without_the_extra_names_it(setup, tmp_path, monkeypatch, capsys):
