@@ -95,10 +95,14 @@ def run(cfg) -> int:
 
 
 def _describe(detector, cfg) -> dict:
-    """What summary.json records about the detector: the bundle, the device and the threshold's rule if recorded."""
+    """What summary.json records about the detector: the bundle, the device and how its threshold was chosen."""
+    from gaft.deploy import bundle
+
     out = {"bundle": str(cfg.detector), "device": cfg.device}
-    probe = (getattr(detector, "record", None) or {}).get("probe", {})
-    rule = probe.get("threshold_rule") if isinstance(probe, dict) else None
-    if rule:
-        out["threshold_rule"] = rule if isinstance(rule, str) else ", ".join(f"{k} {v}" for k, v in rule.items())
+    if hasattr(detector, "threshold_rule"):  # the bundle's record of the rule (None for older probes)
+        rule = detector.threshold_rule
+        out["threshold_rule"] = rule
+        describe = getattr(bundle, "describe_threshold_rule", None)
+        if describe is not None:
+            out["threshold_rule_text"] = describe(rule)
     return out

@@ -25,7 +25,7 @@ from gaft.data.bags.errors import BagError, where
 from gaft.data.bags.images import IMAGE_TYPES, EncodingError, colour_problem, compressed_kind, decode_colour, image_data
 from gaft.data.bags.reader import Message, deserialize, header_ns, open_bag, resolve_bag, topic_connections, walk
 from gaft.data.image_header import MAX_PIXELS, ImageHeader, ImageHeaderError, check_header, peek_bytes
-from gaft.deploy.sources import Frame, FrameSource
+from gaft.deploy.frames import Frame, FrameSource
 
 
 class BagFrames(FrameSource):

@@ -53,6 +53,7 @@ import cv2
 import numpy as np
 
 from gaft.deploy.event_sinks import EVENTS_NAME, BagEvents, ManifestEvents
+from gaft.deploy.frames import Frame, FrameSource
 from gaft.deploy.overlay import OVERLAY_MODES
 from gaft.deploy.reading import DECODE_WORKERS, batches
 from gaft.deploy.sinks import (
@@ -68,7 +69,7 @@ from gaft.deploy.sinks import (
     Sink,
     merge_summary,
 )
-from gaft.deploy.sources import Frame, FrameSource, Manifest, open_source
+from gaft.deploy.sources import Manifest, open_source
 from gaft.errors import UserError
 from gaft.evaluation.events import AlarmRuleError, parse_alarm
 from gaft.io import write_json
@@ -349,9 +350,9 @@ def format_summary(summary: dict[str, Any]) -> str:
         f"  alarm {summary['alarm']['rule']} at probability {summary['detector']['probability_threshold']:.4f}: "
         f"{f['above_threshold']} frames above, {f['in_alarm']} in alarm, {f['alarm_onsets']} alarm onsets",
     ]
-    rule = summary["detector"].get("threshold_rule")
+    rule = summary["detector"].get("threshold_rule_text")  # how the bundle's threshold was chosen
     if rule:
-        lines.append(f"  threshold rule: {rule}")
+        lines.append(f"  {rule}")
     ev = summary.get("events")
     if ev:
         lines.append(f"  events: {ev['detected']}/{ev['events']} failure sequences alarmed before the intervention "

@@ -13,7 +13,7 @@ from collections import deque
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 
-from gaft.deploy.sources import Frame, FrameSource
+from gaft.deploy.frames import Frame, FrameSource
 
 DECODE_WORKERS = 4  # most threads decoding image files
 READ_AHEAD = 32  # frames decoded ahead of the detector

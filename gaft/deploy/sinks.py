@@ -27,8 +27,8 @@ from typing import Any, TextIO
 
 import numpy as np
 
+from gaft.deploy.frames import Frame, FrameSource
 from gaft.deploy.overlay import OverlayWriter, draw_overlay
-from gaft.deploy.sources import Frame, FrameSource
 from gaft.evaluation.events import StreamingAlarm
 
 CSV_NAME = "detections.csv"

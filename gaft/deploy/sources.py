@@ -43,31 +43,18 @@ import numpy as np
 
 from gaft.data.image_header import MAX_PIXELS, ImageHeader, ImageHeaderError, check_header, peek_header
 from gaft.data.root import RootGuard
+from gaft.deploy.frames import Frame, FrameSource
 from gaft.errors import UserError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 MANIFEST_NAME = "manifest.csv"
 MAX_CONSECUTIVE_FAILURES = 16
-SOURCE_KINDS = ("folder", "video", "manifest", "camera")
+SOURCE_KINDS = ("folder", "video", "manifest", "camera", "bag")
+__all__ = ["Frame", "FrameSource", "SourceError", "open_source", "read_image"]  # Frame: gaft.deploy.frames
 
 
 class SourceError(UserError, ValueError):
     """The input cannot be opened as any source (the message names it and what was expected)."""
-
-
-@dataclass(frozen=True)
-class Frame:
-    """One frame of the input, readable or not."""
-
-    index: int  # position in the input, 0-based (unreadable frames count)
-    name: str  # file path (relative to the folder or manifest), or "frame N" for a video or camera
-    rgb: np.ndarray | None  # uint8 [H, W, 3], None when unreadable
-    timestamp: float | None = None  # seconds, when the source knows it
-    sequence: str = ""  # manifest sequence
-    label: int | None = None  # manifest label (hazard sets)
-    scenario: str = ""
-    error: str | None = None  # why the frame could not be read
-    stamp_ns: int | None = None  # the exact stamp in nanoseconds (bags)
 
 
 def natural_key(name: str) -> list:
@@ -95,29 +82,6 @@ def read_image(path: Path, max_pixels: int | None = MAX_PIXELS) -> tuple[np.ndar
     except ImageHeaderError as err:
         return None, f"cannot decode {path}: {err}"
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), None
-
-
-class FrameSource:
-    """Base of the readers: ``kind``, ``describe()``, ``total`` (frames, when known) and iteration.
-
-    A reader of files also has ``readers()``: one callable per frame that reads it, so that frames can be
-    decoded in parallel (OpenCV decodes without the GIL) and handed on in input order.
-    """
-
-    kind = "source"
-    total: int | None = None
-    fps: float | None = None  # frames per second, when the source knows it (videos, cameras)
-    has_labels = False  # manifests of hazard sets
-    has_sequences = False
-
-    def __iter__(self) -> Iterator[Frame]:
-        raise NotImplementedError
-
-    def describe(self) -> str:
-        raise NotImplementedError
-
-    def close(self) -> None:
-        """Release the device or file (idempotent)."""
 
 
 class ImageFolder(FrameSource):
