@@ -3,8 +3,11 @@
     python bench/backbone.py [--iters 3] [--batch 16] [--backbone dinov2_vits14]
 
 Prints images/s for (a) fused forward under no_grad, (b) forward returning attention plus rollout
-under no_grad, (c) forward + backward through ``lora_qkv_mlp`` with rollout, and last the ratio of
-the time per image of (b) to (a) (target <= 1.25).
+under no_grad, (c) forward + backward through ``lora_qkv_mlp`` with rollout, the ratio of the time per
+image of (b) to (a) (target <= 1.25), and last (d): the fused forward of the same backbone keeping a
+release-size 37×37 position grid (resampled to the working grid once, then cached) against (a), whose
+stored grid is the working one (target about 1: the cache makes the working size cost what it did), with
+the cost of one cached lookup and of one uncached resample.
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ def main() -> None:
     if args.smoke:
         args.backbone, args.img_size, args.batch, args.iters, args.warmup = "tiny", 42, 2, 1, 0
 
-    from gaft.backbone import RandomInitWarning, attention_rollout, build_backbone
+    from gaft.backbone import PRESETS, RandomInitWarning, VisionTransformer, attention_rollout, build_backbone
     from gaft.registry import ADAPTERS
 
     if args.threads:
@@ -55,6 +58,16 @@ def main() -> None:
     print(f"(a) fused forward, no_grad:            {args.batch / t_a:8.2f} images/s  ({t_a:.3f} s/batch)")
     print(f"(b) forward + rollout, no_grad:        {args.batch / t_b:8.2f} images/s  ({t_b:.3f} s/batch)")
 
+    release_grid = VisionTransformer(**{**PRESETS[args.backbone], "img_size": args.img_size}, pos_embed_grid=(37, 37),
+                                     pos_embed_interpolation="release").eval()
+    release_grid.load_state_dict({**model.state_dict(), "pos_embed": torch.randn(1, 1 + 37 * 37, model.embed_dim)})
+
+    def stored_37() -> None:
+        with torch.no_grad():
+            release_grid(x)
+
+    t_a2, t_d = median_times([fused, stored_37], args.iters, args.warmup)
+
     adapter = ADAPTERS.build("lora_qkv_mlp").inject(model)
     target = torch.rand(args.batch, *size, generator=torch.Generator().manual_seed(1))
 
@@ -68,6 +81,13 @@ def main() -> None:
     (t_c,) = median_times([train_step], args.iters, args.warmup)
     print(f"(c) lora_qkv_mlp fwd+bwd with rollout: {args.batch / t_c:8.2f} images/s  ({t_c:.3f} s/batch)")
     print(f"ratio b/a (time per image): {t_b / t_a:.3f}  (target <= 1.25)")
+    print(f"(d) fused forward, stored 37x37 grid:  {args.batch / t_d:8.2f} images/s  ({t_d:.3f} s/batch)")
+    with torch.no_grad():
+        lookup, resample = median_times([lambda: release_grid.pos_embed_for(*grid),
+                                         lambda: release_grid._pos_cache.clear() or release_grid.pos_embed_for(*grid)],
+                                        max(args.iters, 5) * 20, 1)
+    print(f"ratio d/a (time per image, same run): {t_d / t_a2:.3f}  (target about 1; cached lookup "
+          f"{lookup * 1e6:.1f} us, uncached resample {resample * 1e3:.2f} ms per forward)")
 
 
 if __name__ == "__main__":
