@@ -39,6 +39,7 @@ used where it has them. Nothing here imports Lightning.
 
 from __future__ import annotations
 
+import math
 import os
 import shutil
 import sys
@@ -287,6 +288,8 @@ def detect(
     try:
         _check_evaluate(cfg, src)
         threshold = float(detector.threshold)
+        if not math.isfinite(threshold):  # refused before the first frame, not when the summary is written
+            raise DetectError(f"the detector's threshold is {threshold}; expected a finite number (re-export it)")
         # what overlays and logs show: the probability at the threshold (HazardDetector's is on the logit)
         run = Run(Path(out_dir), src, *cfg.rule, threshold, float(getattr(detector, "probability_threshold",
                                                                           threshold)),
@@ -307,8 +310,20 @@ def detect(
             sink.close()
         src.close()
     summary["failure"] = run_failure(summary["frames"], summary["unreadable"])
+    summary = _finite(summary)
     write_json(run.out / SUMMARY_NAME, summary, allow_nan=False, default=_json_default)
     return summary
+
+
+def _finite(value: Any) -> Any:
+    """``value`` with non-finite floats as None (JSON has no NaN; a record may carry one, e.g. an estimate)."""
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    if isinstance(value, float | np.floating) and not math.isfinite(value):
+        return None
+    return value
 
 
 def _summary(run: Run, cfg: DetectConfig, seen: int, stopped_by: str, seconds: float,

@@ -64,3 +64,20 @@ def test_every_onset_gets_a_clip_readable_by_opencv(tmp_path):
     assert summary["clips"] == {"count": 3, "frames_before_after": 3}
     assert summary["files"]["clips"] == str(out / "clips" / "index.md")
     assert not list((out / "clips").glob(".*"))  # no temporary file left
+
+
+def test_gaft_detect_clips_option(tmp_path, monkeypatch, capsys):
+    import gaft.deploy.detector
+    from gaft.cli import main
+
+    _folder(tmp_path / "frames", [0.1, 0.9, 0.1, 0.1])
+    monkeypatch.setattr(gaft.deploy.detector.HazardDetector, "load", staticmethod(lambda path, device: ByRed()))
+    out = tmp_path / "out"
+    assert main(["detect", "--detector", str(tmp_path), "--input", str(tmp_path / "frames"), "--out", str(out),
+                 "--clips", "2", "--no_progress"]) == 0
+    assert f"clips: {out / 'clips' / 'index.md'}" in capsys.readouterr().out
+    (record,) = [json.loads(line) for line in (out / "clips" / "clips.jsonl").read_text().splitlines()]
+    assert record["frames"] == [0, 1, 2, 3] and _frame_count(out / "clips" / record["clip"]) == 4
+    assert main(["detect", "--detector", str(tmp_path), "--input", str(tmp_path / "frames"), "--out", str(out),
+                 "--clips", "-1"]) == 2
+    assert "clips must be at least 0, got -1" in capsys.readouterr().err

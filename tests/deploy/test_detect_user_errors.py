@@ -213,3 +213,15 @@ def test_most_frames_failing_is_a_failed_run(tmp_path):
         "most frames failed: 6 of 10 (first: a: gone)"
     assert run_failure({"seen": 10, "processed": 5, "unreadable": 5}, []) is None
     assert run_failure({"seen": 0, "processed": 0, "unreadable": 0}, []) is None  # nothing arrived: not a failure
+
+
+def test_a_non_finite_threshold_is_refused_before_the_first_frame(tmp_path):
+    from gaft.deploy.detect import DetectError
+
+    folder = tmp_path / "frames"
+    _frames(folder, 2)
+    detector = StandIn()
+    detector.threshold = float("nan")
+    with pytest.raises(DetectError, match="threshold is nan; expected a finite number"):
+        detect(detector, folder, tmp_path / "out", DetectConfig(**QUIET))
+    assert detector.calls == 0
