@@ -53,7 +53,7 @@ class DataCheck:
 def manifest_kind(root: str | os.PathLike, manifest: str = MANIFEST) -> str:
     """``"hazard"`` when ``ROOT/manifest`` has the hazard set's columns (path, label), else ``"traversal"``."""
     try:
-        with open(Path(root) / manifest, newline="", encoding="utf-8-sig") as handle:
+        with open(Path(root) / manifest, newline="", encoding="utf-8-sig", errors="replace") as handle:
             header = [h.strip() for h in next(csv.reader(handle), [])]
     except OSError:
         return "traversal"  # the traversal reader says what is missing

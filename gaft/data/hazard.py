@@ -10,7 +10,6 @@ header or end marker is missing (truncated), a path that leaves the root (unless
 
 from __future__ import annotations
 
-import csv
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -18,12 +17,14 @@ import cv2
 import numpy as np
 
 from gaft.data.image_header import ImageHeaderError, image_header
+from gaft.data.manifest import ManifestFileError, read_manifest
 from gaft.data.root import OUTSIDE_ROOT_HINT, RootGuard
 from gaft.errors import UserError
 
 MANIFEST_NAME = "manifest.csv"
 REQUIRED_COLUMNS = ("path", "label", "scenario")
 OPTIONAL_COLUMNS = ("sequence", "frame_id")
+HEADER_FORM = "path,label,scenario[,sequence][,frame_id]"
 
 
 @dataclass(frozen=True)
@@ -106,26 +107,13 @@ class HazardManifest:
         root = Path(root)
         file = root / MANIFEST_NAME
         name = str(file)
-        if not file.is_file():
-            raise ManifestError([ManifestProblem(name, None, "manifest not found")])
-        problems: list[ManifestProblem] = []
-        with file.open(newline="", encoding="utf-8-sig") as handle:
-            reader = csv.reader(handle)
-            header = next(reader, None)
-            if header is None:
-                raise ManifestError([ManifestProblem(name, 1, "empty file; expected a header path,label,scenario")])
-            header = [h.strip() for h in header]
-            missing = [c for c in REQUIRED_COLUMNS if c not in header]
-            if missing:
-                problems.append(
-                    ManifestProblem(
-                        name, 1, f"missing column(s) {', '.join(missing)}; header must be "
-                        f"path,label,scenario[,sequence][,frame_id], got {','.join(header)}"
-                    )
-                )
-                raise ManifestError(problems)
-            col = {c: header.index(c) for c in (*REQUIRED_COLUMNS, *OPTIONAL_COLUMNS) if c in header}
-            records = list(reader)
+        try:
+            manifest = read_manifest(file, REQUIRED_COLUMNS, OPTIONAL_COLUMNS, form=HEADER_FORM)
+        except ManifestFileError as exc:
+            raise ManifestError([ManifestProblem(name, exc.line, exc.reason)]) from exc
+        problems = [ManifestProblem(name, line, message) for line, message in manifest.problems]
+        if not manifest.header_ok:
+            raise ManifestError(problems)
 
         guard = None if allow_outside_root else RootGuard(root)
         rows: list[HazardRow] = []
@@ -133,14 +121,8 @@ class HazardManifest:
         seen_path: dict[str, int] = {}
         seen_id: dict[str, int] = {}
         positive_scenarios: set[str] = set()  # counted on every positive line, even one with other problems
-        for offset, fields in enumerate(records):
-            line = offset + 2
-            if not fields or all(not f.strip() for f in fields):
-                continue  # blank line
-            if len(fields) != len(header):
-                problems.append(ManifestProblem(name, line, f"expected {len(header)} fields, got {len(fields)}"))
-                continue
-            get = {c: fields[i].strip() for c, i in col.items()}
+        for entry in manifest.lines:
+            line, get = entry.line, entry.values
             path, label_text, scenario = get["path"], get["label"], get["scenario"]
             frame_id = get.get("frame_id") or path
             if label_text == "1" and scenario:
@@ -167,7 +149,7 @@ class HazardManifest:
             elif path:
                 seen_path[path] = line
             if frame_id in seen_id:
-                if frame_id != path or "frame_id" in col:
+                if frame_id != path or "frame_id" in manifest.columns:
                     problems.append(
                         ManifestProblem(
                             name, line, f"duplicate frame_id {frame_id!r} (first on line {seen_id[frame_id]})"

@@ -18,7 +18,6 @@ whose ``reason`` lets a long run count them instead of stopping.
 
 from __future__ import annotations
 
-import csv
 import json
 import logging
 import math
@@ -30,6 +29,8 @@ import cv2
 import numpy as np
 
 from gaft.camera import Camera
+from gaft.data.image_header import ImageHeaderError, image_header
+from gaft.data.manifest import ManifestFileError, read_manifest
 from gaft.data.root import OUTSIDE_ROOT_HINT, RootGuard
 from gaft.errors import UserError
 from gaft.io import atomic_write, file_sha256, numpy_file_problem
@@ -164,6 +165,11 @@ def write_camera(path: str | os.PathLike, camera: Camera, depth: DepthEncoding =
 def _decode(path: Path, what: str) -> np.ndarray:
     if not path.is_file():
         raise FrameError("missing_file", f"{what} file {path} does not exist")
+    if path.suffix.lower() in (".png", ".jpg", ".jpeg"):  # judged by the header first: truncation, a decode bomb
+        try:
+            image_header(path)
+        except ImageHeaderError as exc:
+            raise FrameError("unreadable_file", f"{what} file {path} is not a readable image: {exc}") from exc
     try:
         buffer = np.fromfile(path, dtype=np.uint8)
     except OSError as exc:
@@ -288,42 +294,31 @@ class TraversalSet:
         path = self.manifest_path
         if not path.is_file():
             raise DatasetError(f"manifest {path} does not exist (build one with 'gaft data index {self.root}')")
-        with open(path, newline="") as f:
-            reader = csv.reader(f)
-            header = next(reader, None)
-            if header is None:
-                raise DatasetError(f"{path}: empty file, expected a header line {HEADER_FORM!r}")
-            header = [h.strip() for h in header]
-            missing = [c for c in MANIFEST_COLUMNS if c not in header]
-            unknown = [c for c in header if c not in MANIFEST_COLUMNS + OPTIONAL_COLUMNS]
-            if missing or unknown or len(set(header)) != len(header):
-                raise DatasetError(f"{path}, line 1: header {','.join(header)!r} must be {HEADER_FORM!r} "
-                                   f"(missing: {missing or 'none'}, unknown: {unknown or 'none'})")
-            col = {name: header.index(name) for name in header}
-            guard = None if self.allow_outside_root else RootGuard(self.root)
-            rows, problems = [], []
-            for values in reader:
-                line = reader.line_num
-                if not any(v.strip() for v in values):
-                    continue
-                if len(values) != len(header):
-                    problems.append(f"{path}, line {line}: {len(values)} fields, expected {len(header)}")
-                    continue
-                get = {name: values[i].strip() for name, i in col.items()}
-                for name in MANIFEST_COLUMNS:
-                    if not get[name]:
-                        problems.append(f"{path}, line {line}: empty {name!r} path")
-                if get["rgb"] and Path(get["rgb"]).suffix.lower() not in RGB_SUFFIXES:
-                    problems.append(f"{path}, line {line}: rgb {get['rgb']!r} must be one of {RGB_SUFFIXES}")
-                if get["depth"] and Path(get["depth"]).suffix.lower() not in DEPTH_SUFFIXES:
-                    problems.append(f"{path}, line {line}: depth {get['depth']!r} must be one of {DEPTH_SUFFIXES}")
-                for name in (n for n in ("rgb", "depth", "camera") if guard is not None and get.get(n)):
-                    outside = guard.problem(get[name])
-                    if outside:
-                        problems.append(f"{path}, line {line}: {name} path {get[name]!r} leaves the dataset root "
-                                        f"{self.root}: {outside}")
-                rows.append(_Row(line, get["rgb"], get["depth"], get.get("sequence", ""),
-                                 get.get("camera") or DEFAULT_CAMERA))
+        try:
+            manifest = read_manifest(path, MANIFEST_COLUMNS, OPTIONAL_COLUMNS, form=HEADER_FORM, allow_unknown=False)
+        except ManifestFileError as exc:
+            raise DatasetError(str(exc)) from exc
+        problems = [f"{path}, line {line}: {message}" for line, message in manifest.problems]
+        if not manifest.header_ok:
+            raise DatasetError(problems[0])
+        guard = None if self.allow_outside_root else RootGuard(self.root)
+        rows = []
+        for entry in manifest.lines:
+            line, get = entry.line, entry.values
+            for name in MANIFEST_COLUMNS:
+                if not get[name]:
+                    problems.append(f"{path}, line {line}: empty {name!r} path")
+            if get["rgb"] and Path(get["rgb"]).suffix.lower() not in RGB_SUFFIXES:
+                problems.append(f"{path}, line {line}: rgb {get['rgb']!r} must be one of {RGB_SUFFIXES}")
+            if get["depth"] and Path(get["depth"]).suffix.lower() not in DEPTH_SUFFIXES:
+                problems.append(f"{path}, line {line}: depth {get['depth']!r} must be one of {DEPTH_SUFFIXES}")
+            for name in (n for n in ("rgb", "depth", "camera") if guard is not None and get.get(n)):
+                outside = guard.problem(get[name])
+                if outside:
+                    problems.append(f"{path}, line {line}: {name} path {get[name]!r} leaves the dataset root "
+                                    f"{self.root}: {outside}")
+            rows.append(_Row(line, get["rgb"], get["depth"], get.get("sequence", ""),
+                             get.get("camera") or DEFAULT_CAMERA))
         if problems:
             hint = f"\n({OUTSIDE_ROOT_HINT})" if any("leaves the dataset root" in p for p in problems) else ""
             raise DatasetError(f"{len(problems)} problem(s) in {path}:\n  " + "\n  ".join(problems) + hint)

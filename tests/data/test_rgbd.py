@@ -118,8 +118,8 @@ def test_read_depth_scale(tmp_path):
 
 
 @pytest.mark.parametrize("text, match", [
-    ("rgb,dpth\na.png,a.png\n", r"line 1: header"),
-    ("rgb,depth\na.png,a.png,extra\n", r"line 2: 3 fields, expected 2"),
+    ("rgb,dpth\na.png,a.png\n", r"line 1: missing column\(s\) depth; unknown column\(s\) dpth; the header"),
+    ("rgb,depth\na.png,a.png,extra\n", r"line 2: expected 2 fields, got 3"),
     ("rgb,depth\na.png,a.png\nb.png,\n", r"line 3: empty 'depth'"),
     ("rgb,depth\nx/a.png,a.png\ny/a.png,b.png\n", r"line 3: frame id 'a' .* also on line 2"),
     ("rgb,depth\na.png,a.tif\n", r"line 2: depth 'a.tif' must be one of"),
