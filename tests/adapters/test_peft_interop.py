@@ -104,7 +104,11 @@ def test_a_peft_lora_made_by_peft_imports_exactly(base, tmp_path):
     tuned.save_pretrained(tmp_path / "peft")
     x = torch.randn(2, 3, SIZE, SIZE, generator=gen)
     theirs = hf_features(folder, tmp_path / "peft", x)
-    adapter = load_adapter(import_peft(tmp_path / "peft", tmp_path / "mine.safetensors", cfg), cfg)
+    from gaft.cli import main
+
+    assert main(["adapters", "import-peft", str(tmp_path / "peft"), "--out", str(tmp_path / "mine.safetensors"),
+                 "--backbone.name", "tiny", "--backbone.weights", str(folder), "--backbone.img_size", str(SIZE)]) == 0
+    adapter = load_adapter(tmp_path / "mine.safetensors", cfg)
     assert adapter.r == 4 and sorted(adapter.targets) == ["attn.qkv", "mlp.fc2"]  # q and v: 2 + 2
     assert (gaft_features(adapter.backbone, x) - theirs).abs().max() <= TOL
 
