@@ -85,11 +85,16 @@ def run(cfg) -> int:
     for file in result.files:
         print(f"  {file}")
     if result.check is not None:
-        report = result.check
-        print(f"export gate on {report['set']} ({report['frames']} frames, alarm {report['alarm']}): passed")
+        report, eager = result.check, result.check["eager"]
+
+        def g(value) -> str:
+            return "n/a" if value is None else f"{value:.3g}"
+
+        print(f"export gate on {report['set']} ({report['frames']} frames, alarm {report['alarm']}): passed; eager "
+              f"model: event recall {g(eager['event_recall'])}, mean lead {g(eager['mean_lead_frames'])} frames, "
+              f"{g(eager['false_alarms_per_1k'])} false alarms per 1k")
         for name, form in report["forms"].items():
-            print(f"  {name}: max |Δlogit| {form['max_abs_logit_delta']:.3g}, {form['decision_changes']} decisions "
-                  f"differ, event recall {form['event_recall']}, mean lead {form['mean_lead_frames']} frames, "
-                  f"{form['false_alarms_per_1k']} false alarms per 1k (eager: {report['eager']['event_recall']}, "
-                  f"{report['eager']['mean_lead_frames']}, {report['eager']['false_alarms_per_1k']})")
+            print(f"  {name}: max |Δlogit| {g(form['max_abs_logit_delta'])}, {form['decision_changes']} decisions "
+                  f"differ, event recall {g(form['event_recall'])}, mean lead {g(form['mean_lead_frames'])}, "
+                  f"{g(form['false_alarms_per_1k'])} false alarms per 1k")
     return 0

@@ -343,8 +343,10 @@ def build_network(bundle: Bundle, device: str | torch.device = "cpu") -> Detecto
     if not isinstance(arch, Mapping):
         raise BundleError(f"{bundle.source}: key 'backbone.architecture' is missing")
     try:
-        with torch.device("meta"):  # shapes only: every value comes from the bundle
-            backbone = VisionTransformer(**arch)
+        # built on the CPU and then given the bundle's tensors (assign): a meta-device build would be free of
+        # memory but its random initialisation goes through torch's reference kernels, whose first use
+        # imports the compiler stack (seconds at every load; a CPU initialisation of ViT-S takes ~0.3 s)
+        backbone = VisionTransformer(**arch)
     except TypeError as err:
         raise BundleError(f"{bundle.source}: backbone.architecture does not describe a gaft ViT ({err})") from err
     kept = (record.get("adapter") or {}).get("kept")

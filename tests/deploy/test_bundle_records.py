@@ -242,7 +242,7 @@ def killed(path, data):
 bundle.atomic_write = killed
 export_detector(sys.argv[1], BackboneConfig(name="tiny", img_size=28), sys.argv[3], format="bundle")
 """
-KILL_POINTS = ("detector.safetensors", "detector.json")
+KILL_POINTS = ("detector.safetensors",)  # a real SIGKILL; the later point is simulated in-process below
 
 
 @pytest.fixture(scope="module")
@@ -265,18 +265,39 @@ def runs(made, tmp_path_factory):
     return base, done
 
 
-@pytest.mark.parametrize("killed_at", KILL_POINTS)
-def test_a_sigkill_mid_export_never_leaves_a_record_beside_other_files(runs, killed_at):
+def test_a_sigkill_mid_export_never_leaves_a_record_beside_other_files(runs):
     base, done = runs
-    copy = base / killed_at
-    assert done[killed_at][0] == -9, done[killed_at][2]
-    if killed_at == "detector.safetensors":  # old records gone, new weights not yet written: no bundle
-        with pytest.raises(BundleError, match="no detector bundle here"):
-            read_bundle(copy)
-    else:  # the weights' header is the record: it describes the files now beside it (no graph any more)
-        bundle = read_bundle(copy)
-        assert "onnx" not in bundle.record and not (copy / "detector.json").exists()
+    copy = base / "detector.safetensors"
+    assert done["detector.safetensors"][0] == -9, done["detector.safetensors"][2]
+    # killed while writing the weights: the old records went first, so there is no bundle, not an old record
+    # beside a new graph or new weights
+    with pytest.raises(BundleError, match="no detector bundle here"):
+        read_bundle(copy)
     assert not (copy / "detector.onnx").exists()  # the old graph went with its record
+
+
+class _Killed(BaseException):
+    """Stands for a kill: nothing after it runs (the export's clean-up only removes its temporary files)."""
+
+
+def test_an_export_stopped_before_its_json_leaves_the_weights_header_as_the_record(made, tmp_path, monkeypatch):
+    import gaft.deploy.bundle as bundle_module
+
+    copy = tmp_path / "det"
+    shutil.copytree(made / "det", copy)  # an earlier ONNX export
+    write = bundle_module.atomic_write
+
+    def stopped(path, data):
+        if Path(path).name == "detector.json":
+            raise _Killed
+        return write(path, data)
+
+    monkeypatch.setattr(bundle_module, "atomic_write", stopped)
+    with pytest.raises(_Killed):
+        export_detector(copy, BACKBONE, made / "probe", format="bundle")
+    bundle = read_bundle(copy)  # the header describes what is beside it: no graph any more
+    assert "onnx" not in bundle.record and not (copy / "detector.json").exists()
+    assert not (copy / "detector.onnx").exists() and not list(copy.glob(".*"))
 
 
 def test_export_cli_refusals_are_one_line_with_exit_code_2(runs):
