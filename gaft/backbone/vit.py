@@ -14,6 +14,10 @@ previous block's prompt tokens right after CLS; ``None`` means no prompts in tha
 Register models (``dinov2_vits14_reg``: 4 registers) put their register tokens right after CLS, as the
 release does; they take no position embedding. The token order is CLS, prompts, registers, patches, and
 every token before the first patch counts in ``num_prefix_tokens``.
+
+``pos_embed`` holds the grid the weights store (``pos_embed_grid``: 37×37 in the release, the working
+grid of a random backbone); every input grid takes :meth:`VisionTransformer.pos_embed_for`, resampled
+from that grid by the weights format's rule and cached per grid (:mod:`gaft.backbone.pos_embed`).
 """
 
 from __future__ import annotations
