@@ -132,6 +132,8 @@ def download(url: str, path: Path, *, progress: bool = True, timeout: float = 60
         if path.is_file():  # another process finished it while this one waited
             return check_lock(path, source=url)
         partial = path.with_name(path.name + ".partial")
+        if progress:
+            print(f"gaft: downloading {url} to {path}", file=sys.stderr, flush=True)
         for _ in range(ATTEMPTS):
             try:
                 if _fetch(url, partial, path, progress=progress, timeout=timeout):
