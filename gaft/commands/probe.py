@@ -10,7 +10,7 @@ The config is a probe config of ``gaft test`` (``model``: the feature extractor 
 and protocol settings; ``data``: the hazard set; ``trainer``: the Lightning Trainer of the feature
 extraction), unchanged; features come from the same cache. One probe is trained on every row (all scenarios'
 positives with their variants, all normals) with the protocol's probe settings; its threshold is chosen on
-held-out scores (docs/method.md D9.13, D9.14): ``--threshold_by cv`` (default) F2-optimal on grouped
+held-out scores (docs/method.md D9.13, D9.15): ``--threshold_by cv`` (default) F2-optimal on grouped
 out-of-fold scores, on the final probe's scale; ``false_alarms`` the threshold that keeps alarm onsets on
 held-out normal sequences at or under ``--false_alarms_per_1k`` per 1,000 frames under the temporal rule
 ``--alarm k/n``; ``loso`` F2-optimal on per-scenario probes (warns: their logits live on another scale).

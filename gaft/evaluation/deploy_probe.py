@@ -8,7 +8,7 @@ fit`` (:mod:`gaft.pipelines.probe_fit`) and ``gaft export`` call these.
 their variants, every normal) with the protocol's probe settings (:class:`gaft.heads.probe.ProbeConfig`,
 docs/method.md §9.2). Its threshold is chosen on *held-out* scores of originals, each scored by a probe
 that never saw it, by a rule of :mod:`gaft.evaluation.thresholds`, and applied to the probe trained on
-everything. Thresholds are on logits. ``threshold_by`` (docs/method.md D9.13, D9.14):
+everything. Thresholds are on logits. ``threshold_by`` (docs/method.md D9.13, D9.15):
 
 - ``cv`` (default): grouped stratified ``folds``-fold cross-validation over the whole set (group = source
   frame, so a frame and its variants share a fold; D9.4), folds drawn from ``default_rng([seed, 0, 2, 0])``

@@ -2,7 +2,7 @@
 
 Both rules take the held-out scores of originals (each scored by a probe that never saw it; see
 :mod:`gaft.evaluation.deploy_probe` for how they are made) and return a threshold on the logit, alarm
-when ``logit ≥ threshold``, with what the rule measured there (docs/method.md D9.13, D9.14):
+when ``logit ≥ threshold``, with what the rule measured there (docs/method.md D9.13, D9.15):
 
 - :func:`fbeta_rule`: the F_β-optimal threshold (the protocol's rule, D9.5: candidates the distinct
   scores, ties to the higher threshold).

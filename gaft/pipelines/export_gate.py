@@ -1,6 +1,6 @@
 """The export gate: does every exported form of the detector behave like the trained model on a hazard set?
 
-``gaft export ... --check HAZARD_SET`` runs, on every frame of the set (docs/method.md D9.15):
+``gaft export ... --check HAZARD_SET`` runs, on every frame of the set (docs/method.md D9.16):
 
 - ``eager``: the model as trained: the backbone with its adapter *unmerged* and the probe, on the
   OpenCV preprocessing the probe's features were made with (the reference);
