@@ -29,6 +29,7 @@ CONFIGS = REPO / "configs"
 SKIPPED = ("study",)
 SUBCOMMANDS = {
     "gaft.modules.stage1.GeoAnchoredAdaptation": "fit",
+    "gaft.pipelines.hazard.hazard_evaluation": "test",  # builds a gaft.modules.extractor.HazardFeatureExtractor
     "gaft.modules.extractor.HazardFeatureExtractor": "test",
 }
 STACKED = re.compile(r"stacked on (configs/[\w./-]+\.yaml)")

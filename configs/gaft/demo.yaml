@@ -26,7 +26,7 @@ trainer:
         save_top_k: 1
         save_last: true
         filename: best
-    - class_path: gaft.modules.callbacks.Stage1Evidence  # stage1_evidence.{json,png} beside checkpoints/
+    - class_path: gaft.modules.evidence.Stage1Evidence  # stage1_evidence.{json,png} beside checkpoints/
       init_args:
         frames: 4             # held-out frames in the figure RGB | M* | R frozen | R adapted
         max_frames: null      # null: every held-out frame

@@ -12,7 +12,7 @@ trainer:
   logger: false
   enable_checkpointing: false
 model:
-  class_path: gaft.modules.extractor.HazardFeatureExtractor
+  class_path: gaft.pipelines.hazard.hazard_evaluation
   init_args:
     backbone:
       name: dinov2_vits14

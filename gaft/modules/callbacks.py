@@ -1,9 +1,8 @@
-"""Callbacks of the Stage 1 module: adapter files beside checkpoints, and the Stage 1 evidence at the end of a fit."""
+"""The adapter files beside a Stage 1 fit's checkpoints (the evidence callback: :mod:`gaft.modules.evidence`)."""
 
 from __future__ import annotations
 
 import json
-import os
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -32,7 +31,7 @@ class AdapterCheckpoint(ModelCheckpoint):
     older gaft could leave it behind (the final ``last.ckpt`` written, its adapter still of an earlier step,
     and the resumed fit, finding training finished, saving nothing). So a resumed fit compares every
     checkpoint of its folder with the ``training.global_step`` its adapter records when it starts, and
-    rewrites a stale adapter from that checkpoint's own weights (docs/method.md §14 D8.8). Stage 2 never
+    rewrites a stale adapter from that checkpoint's own weights (docs/method.md §14 D8.11). Stage 2 never
     reads an adapter of another step than the checkpoint beside it.
     """
 
@@ -108,91 +107,3 @@ def _weights_of(module: pl.LightningModule, state_dict: dict):
     finally:
         with torch.no_grad():
             module.load_state_dict(saved, strict=False)
-
-
-class Stage1Evidence(pl.Callback):
-    """At the end of a fit, the Stage 1 evidence of the adapter Stage 2 will use, on the held-out sequences.
-
-    Writes ``stage1_evidence.json`` (L_geo and corr(R, M*) with adapters off and on, L_KL; per frame and as
-    means) and ``stage1_evidence.png`` (RGB | M* | R frozen | R adapted of the first ``frames`` validation
-    frames) into the fit's log directory, beside ``checkpoints/`` (:mod:`gaft.modules.evidence`,
-    :mod:`gaft.evaluation.stage1_evidence`). Rank 0 only; the module's weights are restored afterwards.
-
-    Args:
-        frames: frames the figure shows.
-        max_frames: evaluate at most this many validation frames (``None``: all of them).
-        adapter: ``best``: the adapter of the best checkpoint (``AdapterCheckpoint``'s ``best.adapter.safetensors``,
-            what Stage 2 loads), or the weights at the end of the fit when there is none; ``last``: the
-            weights at the end of the fit.
-    """
-
-    def __init__(self, frames: int = 4, max_frames: int | None = None, adapter: str = "best") -> None:
-        if adapter not in ("best", "last"):
-            raise ValueError(f"Stage1Evidence adapter must be 'best' or 'last', got {adapter!r}")
-        if frames < 0 or (max_frames is not None and max_frames < 1):
-            raise ValueError(f"Stage1Evidence needs frames >= 0 and max_frames >= 1 or null, got {frames} and "
-                             f"{max_frames}")
-        self.frames, self.max_frames, self.adapter = int(frames), max_frames, adapter
-
-    def on_fit_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
-        if not trainer.is_global_zero or trainer.sanity_checking:
-            return
-        self.write(trainer, pl_module)
-
-    def out_dir(self, trainer: pl.Trainer) -> Path:
-        """The log directory: the parent of the checkpoint folder, else the trainer's log dir."""
-        checkpoint = trainer.checkpoint_callback
-        if checkpoint is not None and getattr(checkpoint, "dirpath", None):
-            return Path(checkpoint.dirpath).parent
-        return Path(trainer.log_dir or trainer.default_root_dir)
-
-    def _best_adapter(self, trainer: pl.Trainer) -> Path | None:
-        checkpoint = trainer.checkpoint_callback
-        best = getattr(checkpoint, "best_model_path", "") if checkpoint is not None else ""
-        path = adapter_path(best) if best else None
-        return path if path is not None and path.is_file() else None
-
-    def write(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> Path:
-        """Compute the evidence and write both files; returns the JSON file's path."""
-        from safetensors.torch import load_file
-
-        from gaft.adapters.io import backbone_record
-        from gaft.evaluation.stage1_evidence import EVIDENCE_FIGURE, EVIDENCE_FILE
-        from gaft.io import atomic_write
-        from gaft.modules.evidence import collect_evidence, evidence_figure, evidence_record
-
-        datamodule = trainer.datamodule
-        loader = datamodule.val_dataloader() if datamodule is not None else []
-        held_out = bool(loader)  # ForEntDataModule serves [] without held-out sequences (val_frac 0)
-        best = self._best_adapter(trainer) if self.adapter == "best" else None
-        saved = {k: v.clone() for k, v in pl_module.adapter.state_dict().items()} if best is not None else None
-        try:
-            if best is not None:
-                device = next(iter(pl_module.adapter.parameters())).device
-                pl_module.adapter.load_state_dict({k: v.to(device) for k, v in load_file(str(best)).items()})
-            evidence = collect_evidence(pl_module, loader, self.frames, self.max_frames)
-        finally:
-            if saved is not None:
-                pl_module.adapter.load_state_dict(saved)
-        config = pl_module.backbone_config
-        facts = {
-            "split": "validation: held-out traversal sequences" if held_out else "none: no held-out sequences "
-                     "(val_frac 0), nothing evaluated",
-            "adapter_weights": best.name if best is not None else "end of fit",
-            "epoch": int(trainer.current_epoch), "global_step": int(trainer.global_step),
-            "seed": int(os.environ["PL_GLOBAL_SEED"]) if os.environ.get("PL_GLOBAL_SEED") else None,
-            "adapter": pl_module.adapter_spec,
-            "adapter_parameters": int(pl_module.adapter.num_parameters()),
-            "backbone": backbone_record(config, pl_module.weights_sha256),
-            "random_init": config.weights is None,
-            "figure": EVIDENCE_FIGURE if evidence.figure else None,
-        }  # fmt: skip
-        out = self.out_dir(trainer)
-        record = evidence_record(evidence, pl_module.beta_kl, **facts)
-        atomic_write(out / EVIDENCE_FILE, json.dumps(record, indent=1, allow_nan=False) + "\n")
-        weights = "random init" if config.weights is None else Path(config.weights).name
-        png = evidence_figure(evidence, title=f"{'/'.join(out.parts[-3:])}: {facts['adapter_weights']}, backbone "
-                                              f"{config.name} ({weights}); held-out frames")
-        if png is not None:
-            atomic_write(out / EVIDENCE_FIGURE, png)
-        return out / EVIDENCE_FILE

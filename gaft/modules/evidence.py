@@ -8,25 +8,29 @@ Means run over frames with a usable prior (L_geo, r) and over readable frames (L
 (docs/method.md §14 D8.1, D8.2). Computed in float32 whatever the training precision.
 
 The figure shows the first frames of the split (the TensorBoard preview's): RGB | M* | R frozen | R adapted.
-:class:`gaft.modules.callbacks.Stage1Evidence` runs this at the end of a fit; where the files go and how
-a report finds them: :mod:`gaft.evaluation.stage1_evidence`.
+:class:`Stage1Evidence` (a callback of ``configs/gaft/*.yaml``) runs this at the end of a fit and hands the
+numbers to :mod:`gaft.evaluation.stage1_evidence`, which owns the files: their record, figure, writing,
+reading and finding (for the report, :mod:`gaft.evaluation.report.stage1`).
 """
 
 from __future__ import annotations
 
-import io
 import math
+import os
 from collections.abc import Iterable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
+import lightning.pytorch as pl
 import numpy as np
 import torch
 from torch import Tensor
 
 from gaft.data.preprocess import IMAGENET_MEAN, IMAGENET_STD
-from gaft.evaluation.stage1_evidence import FORMAT, VERSION
-from gaft.modules.losses import geo_error, kl_divergence, rollout_correlation
+from gaft.evaluation.stage1_evidence import EVIDENCE_FIGURE, evidence_figure, evidence_record, write_evidence
+from gaft.modules.callbacks import adapter_path
+from gaft.modules.losses import geo_error, kl_divergence, rollout_correlation, stage1_loss
 
 PER_FRAME = ("loss_geo_frozen", "loss_geo_adapted", "corr_frozen", "corr_adapted", "loss_kl")
 
@@ -108,7 +112,7 @@ class Evidence:
             "adapted": {"loss_geo": adapted_geo, "corr": mean("corr_adapted"), "corr_frames": count("corr_adapted"),
                         "loss_kl": kl},
             "beta_kl": float(beta_kl),
-            "loss": None if adapted_geo is None or kl is None else adapted_geo + beta_kl * kl,
+            "loss": None if adapted_geo is None or kl is None else stage1_loss(adapted_geo, kl, beta_kl),
         }  # fmt: skip
 
     def per_frame(self) -> dict[str, list]:
@@ -136,50 +140,90 @@ def collect_evidence(model, batches: Iterable[dict[str, Any]], figure_frames: in
     return evidence
 
 
-def evidence_record(evidence: Evidence, beta_kl: float, **facts: Any) -> dict[str, Any]:
-    """The whole ``stage1_evidence.json``: format, means, ``facts`` (adapter, backbone, split ...), per frame."""
-    return {"format": FORMAT, "version": VERSION, **evidence.summary(beta_kl), **facts,
-            "figure_frames": [str(f["frame_id"]) for f in evidence.figure], "per_frame": evidence.per_frame()}
-
-
-def evidence_figure(evidence: Evidence, title: str = "") -> bytes | None:
-    """PNG bytes: one row per figure frame, RGB | M* | R frozen | R adapted (viridis, 0 to 1); None without frames."""
-    if not evidence.figure:
-        return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = len(evidence.figure)
-    fig, axes = plt.subplots(rows, 4, figsize=(10.4, 2.75 * rows + 0.5), squeeze=False, constrained_layout=True)
-    grey = plt.get_cmap("viridis").with_extremes(bad="0.55")
-    for row, frame in zip(axes, evidence.figure):
-        invalid = frame["valid"] <= 0
-        row[0].imshow(frame["rgb"])
-        row[0].set_title(f"RGB  {frame['frame_id']}", fontsize=8)
-        row[1].imshow(np.ma.masked_where(invalid, frame["prior"]), cmap=grey, vmin=0, vmax=1)
-        row[1].set_title("M* (grey: no valid depth)", fontsize=8)
-        for ax, name in ((row[2], "frozen"), (row[3], "adapted")):
-            ax.imshow(frame[f"R_{name}"], cmap="viridis", vmin=0, vmax=1)
-            ax.set_title(f"R {name}: r = {_text(frame[f'corr_{name}'], 2)}, "
-                         f"L_geo = {_text(frame[f'loss_geo_{name}'], 3)}", fontsize=8)
-        for ax in row:
-            ax.set_xticks([])
-            ax.set_yticks([])
-    if title:
-        fig.suptitle(title, fontsize=9)
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=90)
-    plt.close(fig)
-    return buffer.getvalue()
-
-
-def _text(value: float, digits: int) -> str:
-    return f"{value:.{digits}f}" if math.isfinite(value) else "—"
-
-
 def _rgb(image: Tensor) -> np.ndarray:
     """Normalised ``[3, S, S]`` → ``[S, S, 3]`` float in [0, 1]."""
     x = image.float().cpu().numpy().transpose(1, 2, 0) * IMAGENET_STD + IMAGENET_MEAN
     return np.clip(x, 0.0, 1.0)
+
+
+class Stage1Evidence(pl.Callback):
+    """At the end of a fit, the Stage 1 evidence of the adapter Stage 2 will use, on the held-out sequences.
+
+    Writes ``stage1_evidence.json`` (L_geo and corr(R, M*) with adapters off and on, L_KL; per frame and as
+    means) and ``stage1_evidence.png`` (RGB | M* | R frozen | R adapted of the first ``frames`` validation
+    frames) into the fit's log directory, beside ``checkpoints/`` (:func:`collect_evidence`,
+    :func:`gaft.evaluation.stage1_evidence.write_evidence`). Rank 0 only; the module's weights are restored afterwards.
+
+    Args:
+        frames: frames the figure shows.
+        max_frames: evaluate at most this many validation frames (``None``: all of them).
+        adapter: ``best``: the adapter of the best checkpoint (``AdapterCheckpoint``'s ``best.adapter.safetensors``,
+            what Stage 2 loads), or the weights at the end of the fit when there is none; ``last``: the
+            weights at the end of the fit.
+    """
+
+    def __init__(self, frames: int = 4, max_frames: int | None = None, adapter: str = "best") -> None:
+        if adapter not in ("best", "last"):
+            raise ValueError(f"Stage1Evidence adapter must be 'best' or 'last', got {adapter!r}")
+        if frames < 0 or (max_frames is not None and max_frames < 1):
+            raise ValueError(f"Stage1Evidence needs frames >= 0 and max_frames >= 1 or null, got {frames} and "
+                             f"{max_frames}")
+        self.frames, self.max_frames, self.adapter = int(frames), max_frames, adapter
+
+    def on_fit_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        if not trainer.is_global_zero or trainer.sanity_checking:
+            return
+        self.write(trainer, pl_module)
+
+    def out_dir(self, trainer: pl.Trainer) -> Path:
+        """The log directory: the parent of the checkpoint folder, else the trainer's log dir."""
+        checkpoint = trainer.checkpoint_callback
+        if checkpoint is not None and getattr(checkpoint, "dirpath", None):
+            return Path(checkpoint.dirpath).parent
+        return Path(trainer.log_dir or trainer.default_root_dir)
+
+    def _best_adapter(self, trainer: pl.Trainer) -> Path | None:
+        checkpoint = trainer.checkpoint_callback
+        best = getattr(checkpoint, "best_model_path", "") if checkpoint is not None else ""
+        path = adapter_path(best) if best else None
+        return path if path is not None and path.is_file() else None
+
+    def write(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> Path:
+        """Compute the evidence and write both files; returns the JSON file's path."""
+        from safetensors.torch import load_file
+
+        from gaft.adapters.io import backbone_record
+
+        datamodule = trainer.datamodule
+        loader = datamodule.val_dataloader() if datamodule is not None else []
+        held_out = bool(loader)  # ForEntDataModule serves [] without held-out sequences (val_frac 0)
+        best = self._best_adapter(trainer) if self.adapter == "best" else None
+        saved = {k: v.clone() for k, v in pl_module.adapter.state_dict().items()} if best is not None else None
+        try:
+            if best is not None:
+                device = next(iter(pl_module.adapter.parameters())).device
+                pl_module.adapter.load_state_dict({k: v.to(device) for k, v in load_file(str(best)).items()})
+            evidence = collect_evidence(pl_module, loader, self.frames, self.max_frames)
+        finally:
+            if saved is not None:
+                pl_module.adapter.load_state_dict(saved)
+        config = pl_module.backbone_config
+        facts = {
+            "split": "validation: held-out traversal sequences" if held_out else "none: no held-out sequences "
+                     "(val_frac 0), nothing evaluated",
+            "adapter_weights": best.name if best is not None else "end of fit",
+            "epoch": int(trainer.current_epoch), "global_step": int(trainer.global_step),
+            "seed": int(os.environ["PL_GLOBAL_SEED"]) if os.environ.get("PL_GLOBAL_SEED") else None,
+            "adapter": pl_module.adapter_spec,
+            "adapter_parameters": int(pl_module.adapter.num_parameters()),
+            "backbone": backbone_record(config, pl_module.weights_sha256),
+            "random_init": config.weights is None,
+            "figure": EVIDENCE_FIGURE if evidence.figure else None,
+        }  # fmt: skip
+        out = self.out_dir(trainer)
+        record = evidence_record(evidence.summary(pl_module.beta_kl), evidence.per_frame(),
+                                 [str(f["frame_id"]) for f in evidence.figure], **facts)
+        weights = "random init" if config.weights is None else Path(config.weights).name
+        png = evidence_figure(evidence.figure, title=f"{'/'.join(out.parts[-3:])}: {facts['adapter_weights']}, "
+                                                     f"backbone {config.name} ({weights}); held-out frames")
+        return write_evidence(out, record, png)

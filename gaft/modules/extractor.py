@@ -1,116 +1,130 @@
-"""Stage 2 feature extraction as a LightningModule: pooled features of the hazard set (model work only).
+"""Stage 2 feature extraction: a pure torch model of pooled features and its thin LightningModule.
 
-:class:`HazardFeatureExtractor` holds the frozen (optionally adapted) backbone. Its ``predict_step`` /
-``test_step`` run one backbone forward per batch (with attention only when ``rollout`` is requested)
-and pool every requested mode from the same tokens; at the end of the loop the features and row
-indices are gathered from every process (rows a distributed sampler repeated are dropped by index)
-and :meth:`take_features` hands them over in row order.
+:class:`PooledFeatures` is the model (plain ``nn.Module``, no Lightning): the frozen (optionally adapted)
+backbone and the requested poolings; one backbone forward per batch (with attention only when ``rollout``
+is requested) gives every pooling from the same tokens.
 
-What to do with the features — the feature cache, the feature files, the repeated-LOSO protocol — is
-the evaluation pipeline's (:mod:`gaft.pipelines.hazard`), which ``gaft test`` / ``gaft predict`` call.
-The extractor's remaining arguments (``protocol``, ``out_dir``, ``cache_dir``, ``method``, ``run``,
-``group``, ``setting``) are the settings of that pipeline, kept here so that one ``model:`` section of
-a probe config describes one evaluation.
+:class:`HazardFeatureExtractor` wraps it with the steps only: its ``predict_step`` / ``test_step`` run the
+model on a batch, and at the end of the loop the features and row indices are gathered from every process
+(rows a distributed sampler repeated are dropped by index); :meth:`~HazardFeatureExtractor.take_features`
+hands them over in row order.
+
+The run around it — the evaluated method, run index, output and cache folders, the ablation's group and
+setting, the protocol, the feature cache and the feature files — belongs to the Stage 2 runner
+(:mod:`gaft.pipelines.hazard`), which ``gaft test`` / ``gaft predict`` call.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 import lightning.pytorch as pl
 import numpy as np
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from gaft.backbone import BackboneConfig, attention_rollout
-from gaft.evaluation.protocol import ProtocolConfig
 from gaft.heads.pooling import POOLING_MODES, pool_features
 
 DEFAULT_POOLING = ["rollout", "mean", "cls"]
 
 
-class HazardFeatureExtractor(pl.LightningModule):
-    """Frozen (optionally adapted) backbone → pooled features of every hazard row.
+def check_poolings(pooling: list[str] | str) -> list[str]:
+    """``pooling`` as a list of distinct known modes (the first is the primary one), or a ``ValueError``."""
+    poolings = [pooling] if isinstance(pooling, str) else list(pooling)
+    unknown = [p for p in poolings if p not in POOLING_MODES]
+    if not poolings or unknown or len(set(poolings)) != len(poolings):
+        raise ValueError(f"pooling must list distinct modes of {', '.join(POOLING_MODES)}, got {poolings}")
+    return poolings
+
+
+class PooledFeatures(nn.Module):
+    """Frozen backbone (with the adapter of a Stage 1 file, if any) → ``{pooling: [B, D]}`` of an image batch.
 
     Args:
-        method: method name in the outputs and the report (``frozen_rollout``, ``gaft_qkv_mlp``, ...); required,
-            since the report's tables are keyed by it.
-        backbone: the backbone (``--model.backbone.weights FILE`` for DINOv2's weights).
+        backbone: the backbone (preset, weights file, size).
         adapter: adapter file of Stage 1 (``.safetensors`` from :func:`gaft.adapters.io.save_adapter`);
-            ``None`` evaluates the frozen backbone.
-        pooling: pooling(s) to extract and cache (``rollout``, ``mean``, ``cls``); the first is the
-            primary one the protocol runs on.
-        protocol: protocol settings (repetitions, seed, folds, beta, normal_split_by, chunk, probe).
-        run: Stage-1 run index (seed) of the adapter, recorded for pairing; ``None`` for frozen.
-        out_dir: output folder; may use ``{method}``, ``{run}`` and ``{pooling}`` (the primary pooling).
-        cache_dir: feature cache folder; may use ``{out_dir}`` (default: ``OUT/cache``, inside the output folder).
-            Give several evaluations of one backbone the same folder (a study does) so that they share one
-            backbone forward; ``None`` computes the features every time.
-        require_adapter: refuse to run without ``adapter`` (set by configs of adapted methods).
-        group, setting: ablation family and value of this run (``beta_kl`` / ``0.001``, ``rank`` / ``8``,
-            ``prior`` / ``height_band``, ``pooling`` / ``cls``), recorded in ``summary.json`` for Table 3;
-            both or neither.
+            ``None`` keeps the backbone frozen as it is.
+        pooling: pooling(s) to compute (``rollout``, ``mean``, ``cls``); the first is the primary one.
     """
 
-    def __init__(
-        self,
-        method: str,
-        backbone: BackboneConfig | None = None,
-        adapter: str | None = None,
-        pooling: list[str] | str = DEFAULT_POOLING,
-        protocol: ProtocolConfig | None = None,
-        run: int | None = None,
-        out_dir: str = "runs/probe/{method}",
-        cache_dir: str | None = "{out_dir}/cache",
-        require_adapter: bool = False,
-        group: str | None = None,
-        setting: str | int | float | None = None,
-    ) -> None:
+    def __init__(self, backbone: BackboneConfig, adapter: str | None = None,
+                 pooling: list[str] | str = DEFAULT_POOLING) -> None:
         super().__init__()
-        if not isinstance(method, str) or not method:
-            raise ValueError(f"model.method must name the evaluated method (e.g. gaft_qkv_mlp), got {method!r}")
-        self.method = method
-        if (group is None) != (setting is None):
-            raise ValueError(f"model.group and model.setting go together (Table 3 row), got {group!r} and {setting!r}")
-        self.ablation = {} if group is None else {"group": str(group), "setting": str(setting)}
-        self.backbone_config = backbone or BackboneConfig()
-        self.poolings = [pooling] if isinstance(pooling, str) else list(pooling)
-        unknown = [p for p in self.poolings if p not in POOLING_MODES]
-        if not self.poolings or unknown or len(set(self.poolings)) != len(self.poolings):
-            raise ValueError(
-                f"pooling must list distinct modes of {', '.join(POOLING_MODES)}, got {self.poolings}"
-            )
-        if require_adapter and adapter is None:
-            raise ValueError("this config evaluates an adapted backbone: pass the Stage-1 adapter file with "
-                             "--model.adapter FILE.safetensors")
-        self.protocol = ProtocolConfig.coerce(protocol)
+        self.backbone_config = backbone
+        self.poolings = check_poolings(pooling)
         self.adapter_file = adapter
-        self.run_index = run
-        self.cache_dir = cache_dir  # may name {out_dir}: resolved below
         if adapter is None:
             self.adapter = None
-            self.backbone = self.backbone_config.build()
+            self.backbone = backbone.build()
             self.adapter_params = 0
         else:
             from gaft.adapters.io import load_adapter
 
-            self.adapter = load_adapter(adapter, self.backbone_config)
+            self.adapter = load_adapter(adapter, backbone)
             self.backbone = self.adapter.backbone
             self.adapter_params = int(self.adapter.num_parameters())
         self.backbone.requires_grad_(False)
         self.backbone.eval()
-        self.out_dir = self._format_out_dir(out_dir)
-        if self.cache_dir is not None:
-            self.cache_dir = self.cache_dir.format(out_dir=self.out_dir)
+
+    @torch.no_grad()
+    def forward(self, images: Tensor) -> dict[str, Tensor]:
+        """Pooled features of normalised ``images`` [B, 3, S, S] → {pooling: [B, D] float32}."""
+        need_rollout = "rollout" in self.poolings
+        out = self.backbone(images, return_attention=need_rollout)
+        a = None
+        if need_rollout:
+            a, _ = attention_rollout(out.attentions, out.num_prefix_tokens, self.backbone.grid_size, out_size=None)
+        return {p: pool_features(out.cls.float(), out.patches.float(), a, p) for p in self.poolings}
+
+
+class HazardFeatureExtractor(pl.LightningModule):
+    """The test/predict steps of :class:`PooledFeatures` over a hazard set, gathered in row order.
+
+    Args:
+        backbone: the backbone (``--model.backbone.weights FILE`` for DINOv2's weights).
+        adapter: adapter file of Stage 1; ``None`` evaluates the frozen backbone.
+        pooling: pooling(s) to extract (``rollout``, ``mean``, ``cls``); the first is the primary one the
+            protocol runs on.
+        require_adapter: refuse to run without ``adapter`` (set by configs of adapted methods).
+    """
+
+    def __init__(
+        self,
+        backbone: BackboneConfig | None = None,
+        adapter: str | None = None,
+        pooling: list[str] | str = DEFAULT_POOLING,
+        require_adapter: bool = False,
+    ) -> None:
+        super().__init__()
+        if require_adapter and adapter is None:
+            raise ValueError("this config evaluates an adapted backbone: pass the Stage-1 adapter file with "
+                             "--model.adapter FILE.safetensors")
+        self.model = PooledFeatures(backbone or BackboneConfig(), adapter, pooling)
         self.images_forwarded = 0  # images that went through the backbone in this process
         self._buffers: dict[str, list[Tensor]] = {}
         self._gathered: dict[str, np.ndarray] | None = None
 
-    def _format_out_dir(self, template: str) -> Path:
-        if "{run}" in template and self.run_index is None:
-            raise ValueError(f"out_dir {template!r} uses {{run}} but no run index is set (--model.run N)")
-        return Path(template.format(method=self.method, run=self.run_index, pooling=self.poolings[0]))
+    # what the runner records about the model ----------------------------------------------------
+    @property
+    def backbone(self) -> nn.Module:
+        return self.model.backbone
+
+    @property
+    def backbone_config(self) -> BackboneConfig:
+        return self.model.backbone_config
+
+    @property
+    def poolings(self) -> list[str]:
+        return self.model.poolings
+
+    @property
+    def adapter_file(self) -> str | None:
+        return self.model.adapter_file
+
+    @property
+    def adapter_params(self) -> int:
+        return self.model.adapter_params
 
     @property
     def primary_pooling(self) -> str:
@@ -143,19 +157,9 @@ class HazardFeatureExtractor(pl.LightningModule):
                 "set both to the same value"
             )
 
-    # features -------------------------------------------------------------------------------------
-    @torch.no_grad()
-    def extract(self, images: Tensor) -> dict[str, Tensor]:
-        """Pooled features of normalised ``images`` [B, 3, S, S] → {pooling: [B, D] float32}."""
-        need_rollout = "rollout" in self.poolings
-        out = self.backbone(images, return_attention=need_rollout)
-        a = None
-        if need_rollout:
-            a, _ = attention_rollout(out.attentions, out.num_prefix_tokens, self.backbone.grid_size, out_size=None)
-        return {p: pool_features(out.cls.float(), out.patches.float(), a, p) for p in self.poolings}
-
+    # steps --------------------------------------------------------------------------------------
     def _step(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
-        feats = self.extract(batch["image"])
+        feats = self.model(batch["image"])
         self._buffers.setdefault("index", []).append(batch["index"])
         for p, f in feats.items():
             self._buffers.setdefault(p, []).append(f)

@@ -6,6 +6,8 @@ Nothing here knows Lightning, so the maths is testable on hand-made tensors:
   with Σ W_valid > 0;
 - :func:`kl_loss`: L_KL = KL(softmax(z_frozen) ‖ softmax(z_adapt)) over the CLS features
   (:func:`kl_divergence`), batch mean;
+- :func:`stage1_loss`: L = L_geo + β_kl·L_KL, the one place the two terms are combined (training and the
+  Stage 1 evidence);
 - :func:`rollout_correlation`: Pearson correlation of R and M* over each image's valid pixels, the Stage 1
   evidence that R moved onto M* (not a training loss);
 - :func:`warmup_cosine`: the factor on the base learning rate (linear warm-up, then cosine decay).
@@ -55,6 +57,11 @@ def geo_loss(rollout: Tensor, prior: Tensor, valid: Tensor) -> tuple[Tensor, Ten
     per_image, used = geo_error(rollout, prior, valid)
     count = used.sum()
     return per_image.sum() / count.clamp_min(1), count
+
+
+def stage1_loss(loss_geo, loss_kl, beta_kl: float):
+    """Eq. 3: L = L_geo + β_kl·L_KL (tensors in training, floats in the Stage 1 evidence)."""
+    return loss_geo + beta_kl * loss_kl
 
 
 def kl_loss(z_frozen: Tensor, z_adapt: Tensor, mask: Tensor | None = None) -> Tensor:

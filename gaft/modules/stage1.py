@@ -23,7 +23,6 @@ from pathlib import Path
 from typing import Any
 
 import lightning.pytorch as pl
-import numpy as np
 import torch
 from lightning.pytorch.utilities import rank_zero_info
 from torch import Tensor
@@ -33,7 +32,7 @@ from gaft.adapters.base import Adapter
 from gaft.adapters.io import backbone_record, save_adapter
 from gaft.backbone import BackboneConfig, attention_rollout
 from gaft.errors import UserError
-from gaft.modules.losses import geo_loss, kl_loss, warmup_cosine
+from gaft.modules.losses import geo_loss, kl_loss, stage1_loss, warmup_cosine
 
 log = logging.getLogger(__name__)
 
@@ -106,7 +105,6 @@ class GeoAnchoredAdaptation(pl.LightningModule):
         self.warmup_frac, self.min_lr_frac, self.betas = float(warmup_frac), float(min_lr_frac), tuple(betas)
         self.preview_every_n_steps, self.preview_frames = int(preview_every_n_steps), int(preview_frames)
         self.strict_loading = False  # checkpoints hold the adapter only: the frozen backbone comes from its config
-        self._preview: dict[str, Any] | None = None
         self._excluded: Counter[str] = Counter()
         self._seen = 0
         self.geo_steps = 0  # training steps of this run whose batch had a frame with a valid prior
@@ -139,7 +137,7 @@ class GeoAnchoredAdaptation(pl.LightningModule):
         z_adapt, R = self.rollout(images, tuple(prior.shape[-2:]))
         loss_geo, geo_images = geo_loss(R, prior, valid)
         loss_kl = kl_loss(z_frozen, z_adapt, batch["has_image"].to(torch.bool))
-        return {"loss": loss_geo + self.beta_kl * loss_kl, "loss_geo": loss_geo, "loss_kl": loss_kl,
+        return {"loss": stage1_loss(loss_geo, loss_kl, self.beta_kl), "loss_geo": loss_geo, "loss_kl": loss_kl,
                 "geo_images": geo_images, "R": R}
 
     def _check_finite(self, losses: dict[str, Tensor], batch: dict[str, Any], batch_idx: int) -> None:
@@ -256,46 +254,13 @@ class GeoAnchoredAdaptation(pl.LightningModule):
                             training=facts)
 
     # TensorBoard image grid -------------------------------------------------------------------
-    def on_train_start(self) -> None:
-        if self.preview_every_n_steps and self.trainer.is_global_zero and self.global_step == 0:
-            self.log_preview()  # the frozen model's rollout, the starting point
+    def configure_callbacks(self) -> list[pl.Callback]:
+        """The preview grid RGB | M* | R every ``preview_every_n_steps`` steps (:mod:`gaft.modules.preview`)."""
+        if not self.preview_every_n_steps:
+            return []
+        from gaft.modules.preview import RolloutPreview
 
-    def on_train_batch_end(self, outputs: Any, batch: Any, batch_idx: int) -> None:
-        every = self.preview_every_n_steps
-        if every and self.global_step % every == 0 and self.trainer.is_global_zero:
-            self.log_preview()
-
-    @torch.no_grad()
-    def preview_grid(self, batch: dict[str, Any]) -> Tensor:
-        """``[3, n·S, 3·S]`` float in [0, 1]: one row per frame, RGB | M* | R (upsampled)."""
-        images = batch["image"].to(self.device)
-        _, R = self.rollout(images, tuple(batch["prior"].shape[-2:]))
-        mean = torch.tensor([0.485, 0.456, 0.406], device=self.device)[:, None, None]
-        std = torch.tensor([0.229, 0.224, 0.225], device=self.device)[:, None, None]
-        rgb = (images * std + mean).clamp(0, 1)  # [n, 3, S, S]
-        prior = _colormap(batch["prior"].to(self.device))
-        rollout = _colormap(R.float())
-        rows = torch.cat([rgb, prior, rollout], dim=3)  # [n, 3, S, 3S]
-        return torch.cat(list(rows), dim=1).cpu()
-
-    def log_preview(self) -> None:
-        """Write the preview grid of the fixed validation frames to a TensorBoard logger (if any)."""
-        experiment = getattr(self.logger, "experiment", None)
-        if not hasattr(experiment, "add_image"):
-            return
-        if self._preview is None:
-            datamodule = getattr(self.trainer, "datamodule", None)
-            batch = datamodule.preview_batch(self.preview_frames) if hasattr(datamodule, "preview_batch") else None
-            if batch is None:
-                return
-            self._preview = batch
-        was_training = self.backbone.training
-        self.backbone.eval()
-        try:
-            grid = self.preview_grid(self._preview)
-        finally:
-            self.backbone.train(was_training)
-        experiment.add_image("preview/rgb|prior|rollout", grid, global_step=self.global_step)
+        return [RolloutPreview(self.preview_every_n_steps, self.preview_frames)]
 
 
 def _backbone_config(value: BackboneConfig | Mapping[str, Any]) -> BackboneConfig:
@@ -315,22 +280,3 @@ def _adapter(value: Adapter | Mapping[str, Any]) -> Adapter:
         return ADAPTERS.build(value)
     raise TypeError(f"adapter must be a gaft.adapters.base.Adapter (class_path + init_args), got "
                     f"{type(value).__name__}")
-
-
-def _colormap(maps: Tensor) -> Tensor:
-    """``[n, H, W]`` values in [0, 1] → ``[n, 3, H, W]`` viridis colours."""
-    lut = torch.as_tensor(_viridis(), device=maps.device)  # [256, 3]
-    index = (maps.clamp(0, 1) * 255).round().long()
-    return lut[index].permute(0, 3, 1, 2)
-
-
-_LUT: np.ndarray | None = None
-
-
-def _viridis() -> np.ndarray:
-    global _LUT
-    if _LUT is None:
-        from matplotlib import colormaps
-
-        _LUT = colormaps["viridis"](np.linspace(0, 1, 256))[:, :3].astype(np.float32)
-    return _LUT

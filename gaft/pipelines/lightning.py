@@ -2,9 +2,9 @@
 
 Any LightningModule and DataModule by ``class_path`` (Stage 1: :class:`gaft.modules.stage1.GeoAnchoredAdaptation`
 on a :class:`gaft.data.forent_datamodule.ForEntDataModule`). ``test`` and ``predict`` of a
-:class:`gaft.modules.extractor.HazardFeatureExtractor` run the Stage 2 pipeline
-(:func:`gaft.pipelines.hazard.evaluate` / :func:`gaft.pipelines.hazard.extract_features`): features
-(cached), feature files and, for ``test``, the repeated-LOSO protocol.
+:class:`gaft.modules.extractor.HazardFeatureExtractor` hand over to the Stage 2 runner
+(:class:`gaft.pipelines.hazard.Stage2Runner`): features (cached), feature files and, for ``test``, the
+repeated-LOSO protocol.
 """
 
 from __future__ import annotations
@@ -142,32 +142,33 @@ class GaftCLI(LightningCLI):
             config.pop("config", None)
             self.trainer.callbacks.append(RecordConfig(config))
 
-    # Stage 2: the loops of the extractor feed the evaluation pipeline ----------------------------
+    # Stage 2: the extractor's run is the Stage 2 runner's -------------------------------------------
     def test(self, model, datamodule=None, ckpt_path=None, **kwargs: Any) -> None:
         if isinstance(model, HazardFeatureExtractor):
-            from gaft.evaluation.protocol import check_folder
-            from gaft.pipelines.hazard import evaluate
-
-            check_folder(model.out_dir, model.protocol, model.method, model.run_index)  # before config.yaml
-            self._save_config(model)
-            evaluate(self.trainer, model, datamodule, ckpt_path=ckpt_path)
+            runner = self._stage2(model)
+            runner.check_folder()  # before config.yaml
+            self._save_config(runner.out_dir)
+            runner.evaluate(datamodule, ckpt_path=ckpt_path)
             return
         self.trainer.test(model, datamodule=datamodule, ckpt_path=ckpt_path, **kwargs)
 
     def predict(self, model, datamodule=None, ckpt_path=None, **kwargs: Any) -> None:
         if isinstance(model, HazardFeatureExtractor):
-            from gaft.pipelines.hazard import extract_features
-
-            self._save_config(model)
-            extract_features(self.trainer, model, datamodule, loop="predict", ckpt_path=ckpt_path)
+            runner = self._stage2(model)
+            self._save_config(runner.out_dir)
+            runner.extract(datamodule, loop="predict", ckpt_path=ckpt_path)
             return
         self.trainer.predict(model, datamodule=datamodule, ckpt_path=ckpt_path, **kwargs)
 
+    def _stage2(self, model: HazardFeatureExtractor):
+        from gaft.pipelines.hazard import Stage2Runner
 
-    def _save_config(self, model: HazardFeatureExtractor) -> None:
+        return Stage2Runner(model, self.trainer)
+
+    def _save_config(self, folder: Path) -> None:
         callback = next((c for c in self.trainer.callbacks if isinstance(c, SaveConfig)), None)
         if callback is not None and self.trainer.is_global_zero:
-            callback.write(model.out_dir)
+            callback.write(folder)
 
 
 class RecordConfig(Callback):

@@ -8,7 +8,7 @@ configs/baselines/<name>.yaml``). For each (repetition, direction) of the repeat
 2. builds the backbone and a fresh adapter seeded from (seed, repetition, direction) and trains
    :class:`gaft.modules.supervised.SupervisedAdaptation` on it with a Lightning ``Trainer``;
 3. saves the adapter (:func:`gaft.adapters.io.save_adapter`), freezes it and extracts features of every
-   frame with :func:`gaft.pipelines.hazard.extract_features` (so the feature cache applies);
+   frame with :meth:`gaft.pipelines.hazard.Stage2Runner.extract` (so the feature cache applies);
 4. evaluates that one direction with :func:`gaft.evaluation.protocol.run_protocol` on its own features
    (``features_for``): a new probe, the inner-CV threshold, the same result files as GAFT.
 
@@ -49,7 +49,7 @@ from gaft.heads.pooling import POOLING_MODES
 from gaft.modules.extractor import HazardFeatureExtractor
 from gaft.modules.precision import effective_precision
 from gaft.modules.supervised import SupervisedAdaptation, SupervisedTraining
-from gaft.pipelines.hazard import extract_features
+from gaft.pipelines.hazard import Stage2Runner, Stage2Settings
 
 log = logging.getLogger(__name__)
 
@@ -232,15 +232,15 @@ class SupervisedBaseline:
     def extract_pair(self, adapter_file: Path) -> FeatureTable:
         """Features of every hazard row with the adapted, frozen backbone (cached when ``cache_dir`` is set)."""
         folder = adapter_file.parent
-        extractor = HazardFeatureExtractor(backbone=self.backbone, adapter=str(adapter_file), pooling=[self.pooling],
-                                           method=self.method, run=self.seed, out_dir=str(folder),
-                                           cache_dir=self.cache_dir)
+        extractor = HazardFeatureExtractor(backbone=self.backbone, adapter=str(adapter_file), pooling=[self.pooling])
+        settings = Stage2Settings(method=self.method, protocol=self.protocol, run=self.seed, out_dir=str(folder),
+                                  cache_dir=self.cache_dir)
         accelerator = self.trainer_args.get("accelerator", "auto")
         trainer = pl.Trainer(accelerator=accelerator, devices=1, precision="32-true", logger=False,
                              enable_checkpointing=False, default_root_dir=str(folder),
                              enable_progress_bar=self.trainer_args.get("enable_progress_bar", True),
                              enable_model_summary=False)
-        return extract_features(trainer, extractor, self.data, loop="predict").tables[self.pooling]
+        return Stage2Runner(extractor, trainer, settings).extract(self.data, loop="predict").tables[self.pooling]
 
     # the run --------------------------------------------------------------------------------------
     def frames(self) -> FeatureTable:

@@ -12,7 +12,7 @@ from gaft.evaluation.cache import FeatureCache, cache_key
 from gaft.evaluation.features import load_features
 from gaft.evaluation.protocol import ProtocolConfig
 from gaft.modules.extractor import HazardFeatureExtractor
-from gaft.pipelines.hazard import cache_records, extract_features
+from gaft.pipelines.hazard import cache_records, extract_features, hazard_evaluation
 
 SIZE = 42  # 3×3 patches of 14 px: fast, and still a real rollout over 10 tokens
 
@@ -28,7 +28,7 @@ def hazard_root(tmp_path_factory):
 def _extractor(tmp_path, **kwargs):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RandomInitWarning)
-        return HazardFeatureExtractor(
+        return hazard_evaluation(
             backbone=BackboneConfig(name="tiny", img_size=SIZE),
             **{"method": "frozen_test", "out_dir": str(tmp_path / "out"), **kwargs}
         )
@@ -93,7 +93,7 @@ def test_extract_skips_attention_without_rollout(tmp_path):
         return original(x, return_attention)
 
     model.backbone.forward = spy
-    feats = model.extract(torch.randn(2, 3, SIZE, SIZE))
+    feats = model.model(torch.randn(2, 3, SIZE, SIZE))  # the pure torch model
     assert calls == [False] and set(feats) == {"mean", "cls"} and feats["mean"].shape == (2, 32)
 
 
@@ -111,7 +111,6 @@ def test_cache_keys_separate_pooling_adapter_and_augmentation(hazard_root, tmp_p
     assert cache_key(record) == keys["rollout"]
     other_backbone = _extractor(tmp_path, pooling="rollout")
     other_backbone.backbone_config.seed = 1  # another random init is another backbone
-    other_backbone._weights_sha256 = None
     assert cache_records(other_backbone, dm)["rollout"][0] != keys["rollout"]
 
 

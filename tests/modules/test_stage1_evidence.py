@@ -14,8 +14,7 @@ from gaft.backbone import BackboneConfig
 from gaft.data.forent_datamodule import ForEntDataModule
 from gaft.evaluation.stage1_evidence import EVIDENCE_FIGURE, EVIDENCE_FILE, read_evidence
 from gaft.modules import AdapterCheckpoint, GeoAnchoredAdaptation
-from gaft.modules.callbacks import Stage1Evidence
-from gaft.modules.evidence import collect_evidence, evidence_of_batch
+from gaft.modules.evidence import Stage1Evidence, collect_evidence, evidence_of_batch
 from gaft.modules.losses import geo_loss, rollout_correlation
 from gaft.priors import Proximity
 

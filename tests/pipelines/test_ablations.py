@@ -124,7 +124,7 @@ def test_stage2_records_the_ablation_for_table3(tmp_path, one_thread):
     assert (summary["method"], summary["group"], summary["setting"]) == ("gaft_qkv", "rank", "8")
     run = load_runs([out]).runs[0]
     assert run.label == "gaft_qkv[rank=8]" and run.table == "table3"
-    from gaft.modules.extractor import HazardFeatureExtractor
+    from gaft.pipelines.hazard import hazard_evaluation
 
     with pytest.raises(ValueError, match="model.group and model.setting go together"):
-        HazardFeatureExtractor("gaft_qkv", backbone=backbone, group="rank")
+        hazard_evaluation("gaft_qkv", backbone=backbone, group="rank")

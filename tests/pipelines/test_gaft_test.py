@@ -15,6 +15,7 @@ from gaft.evaluation.features import load_features
 from gaft.evaluation.protocol import RESULT_COLUMNS
 from gaft.evaluation.splits import LosoSplitter
 from gaft.modules.extractor import HazardFeatureExtractor
+from gaft.pipelines.hazard import Stage2Runner
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs" / "probe"
 SIZE = 42
@@ -146,7 +147,7 @@ def test_adapter_file_changes_features_and_is_recorded(first_run, hazard_root, t
     cli = lightning_cli(_args("gaft.yaml", hazard_root, Path(template), cache, "--model.adapter", str(file),
                               "--model.run", "3", "--data.variants", "2", "--model.method", "gaft_qkv"))
     run_dir = tmp_path / "gaft" / "gaft_qkv" / "run3"
-    assert cli.model.out_dir == run_dir and cli.model.images_forwarded == 30 + 12 * 2
+    assert Stage2Runner(cli.model, cli.trainer).out_dir == run_dir and cli.model.images_forwarded == 30 + 12 * 2
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["method"] == "gaft_qkv" and summary["run"] == 3 and summary["adapter_params"] == params
     assert summary["adapter_file"] == str(file)
@@ -164,7 +165,7 @@ def test_adapter_trained_on_another_backbone_is_refused(tmp_path):
     from gaft.adapters.io import AdapterMismatchError
 
     with pytest.raises(AdapterMismatchError, match="weights_sha256"):
-        HazardFeatureExtractor("gaft_test", backbone=BackboneConfig(name="tiny", img_size=SIZE), adapter=str(file))
+        HazardFeatureExtractor(backbone=BackboneConfig(name="tiny", img_size=SIZE), adapter=str(file))
 
 
 def test_a_rerun_into_another_methods_folder_is_refused_before_anything_is_replaced(first_run, hazard_root, capsys):
