@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: venv install test lint demo bench clean
+.PHONY: venv install test test-fast lint demo bench clean
 
 venv: $(PY)
 
@@ -23,8 +23,15 @@ install: $(STAMP)
 lint: install
 	$(VENV)/bin/ruff check gaft tests bench
 
+# The whole suite, then the reproducibility tests (marker "numerics") once more in another numeric environment:
+# one thread and PyTorch's non-vectorised kernels, so that a promise which holds on one CPU only fails here.
 test: install lint
-	$(VENV)/bin/pytest -q
+	$(VENV)/bin/pytest -q --durations=15
+	OMP_NUM_THREADS=1 ATEN_CPU_CAPABILITY=default $(VENV)/bin/pytest -q -m numerics -p no:cacheprovider
+
+# Everything except the end-to-end runs of whole commands and studies (marker "e2e").
+test-fast: install
+	$(VENV)/bin/pytest -q -m "not e2e"
 
 demo: install
 	$(PY) -m gaft.demo

@@ -6,8 +6,10 @@ The demo study (``configs/study/demo.yaml``: frozen, Sup-LoRA QKV, GAFT QKV, GAF
 the synthetic ``tiny`` set: 42-pixel images, a Stage 1 of three steps, 2 LOSO repetitions of 3 folds; one
 seed makes 6 steps (frozen, supervised, two fits, two evaluations on their adapters). It runs into a fresh
 folder with the sequential launcher, then with N steps at once (each child gets 1/N of the CPU threads, and
-its own GPU), checks that both left the same ``results.csv`` and adapter files byte for byte, and prints
-the two wall times, then the speed-up. ``--smoke``: frozen and GAFT QKV only, 1 repetition (CI).
+its own GPU), checks that both left the same ``results.csv`` and adapter files under the reproducibility
+contract (:mod:`gaft.reproducibility`: a child with another thread count sums floats in another order, so
+the files agree within its tolerance, not byte for byte), prints the largest difference, the two wall
+times, then the speed-up. ``--smoke``: frozen and GAFT QKV only, 1 repetition (CI).
 
 The speed-up stays below N: the steps differ in length and a probe waits for its fit, so the last probe
 may run alone; each child still pays its own start (Lightning's setup, reading the data); N children
@@ -35,6 +37,7 @@ def tiny_overrides(out: Path, root: Path, seeds: int, repetitions: int) -> dict:
     return {
         "out": str(out),
         "data": {"traversal": str(root / "traversal"), "hazard": str(root / "hazard")},
+        "backbone": {"name": "tiny", "weights": None},  # the random tiny ViT: no pretrained stand-in needed
         "seeds": seeds,
         "protocol": {"repetitions": repetitions, "seed": 0, "folds": 3},
         "report": {"draws": 200},
@@ -55,7 +58,8 @@ def tiny_overrides(out: Path, root: Path, seeds: int, repetitions: int) -> dict:
 
 
 def compared_files(out: Path) -> list[Path]:
-    """What every launcher must leave identical: each results.csv and each adapter file, relative to ``out``."""
+    """What every launcher must leave equal under the contract: each results.csv and adapter file, relative to
+    ``out``."""
     return sorted(p.relative_to(out) for pattern in ("**/results.csv", "**/*.safetensors") for p in out.glob(pattern))
 
 
@@ -70,6 +74,7 @@ def main() -> None:
 
     from gaft.data.synth import generate
     from gaft.pipelines.study import LocalPool, load_study, run_study, select_methods
+    from gaft.reproducibility import compare_trees
 
     os.chdir(REPO)  # the study file's config paths are relative to the repository root
     work = Path(tempfile.mkdtemp(prefix="gaft_bench_study_"))
@@ -99,15 +104,15 @@ def main() -> None:
             steps = len(outcome.records)
             print(f"{mode:>12}: {steps} steps in {times[mode]:6.1f} s")
         files = compared_files(outs["sequential"])
-        differing = [str(f) for f in files if (outs["sequential"] / f).read_bytes()
-                     != (outs[f"--parallel {args.parallel}"] / f).read_bytes()]
-        print(f"same files: {len(files) - len(differing)} of {len(files)} (results.csv and adapters)"
-              + (f"; DIFFERENT: {', '.join(differing)}" if differing else ""))
+        found = compare_trees(outs[f"--parallel {args.parallel}"], outs["sequential"], files)
+        print(f"files (results.csv and adapters): {found.summary()}")
+        for line in found.differences:
+            print(f"DIFFERENT: {line}")
         load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
         print(f"machine: {cpus} CPU core(s) for this process, load average {load:.1f} at the end")
         speedup = times["sequential"] / times[f"--parallel {args.parallel}"]
         print(f"speed-up of --parallel {args.parallel}: {speedup:.2f}x")
-        if differing:
+        if not found.ok:
             raise SystemExit(1)
     finally:
         shutil.rmtree(work, ignore_errors=True)

@@ -53,6 +53,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         print(__version__)
         return 0
+    from gaft.config_files import resolve_config_args
+
+    argv = resolve_config_args(argv)  # configs/... by name, also from an installed package
     try:
         _check_config_files(argv)
         return _dispatch(argv)

@@ -13,7 +13,8 @@ PACKAGE = Path(__file__).resolve().parents[1] / "gaft"
 
 # (layer, module prefixes); a module belongs to the most specific prefix
 LAYERS = [
-    (1, ("gaft.version", "gaft.errors", "gaft.registry", "gaft.io", "gaft.records", "gaft.camera", "gaft.backbone")),
+    (1, ("gaft.version", "gaft.errors", "gaft.registry", "gaft.io", "gaft.records", "gaft.camera", "gaft.backbone",
+        "gaft.reproducibility", "gaft.config_files")),
     (2, ("gaft.adapters", "gaft.priors", "gaft.heads")),
     (3, ("gaft.data", "gaft.evaluation", "gaft.deploy")),
     (4, ("gaft.modules",)),

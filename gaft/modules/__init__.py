@@ -2,7 +2,10 @@
 
 from gaft.modules.callbacks import AdapterCheckpoint, adapter_path
 from gaft.modules.losses import geo_loss, kl_loss, warmup_cosine
+from gaft.modules.quiet import silence_lightning_tips
 from gaft.modules.stage1 import GeoAnchoredAdaptation, NonFiniteLossError
+
+silence_lightning_tips()
 
 __all__ = [
     "AdapterCheckpoint",

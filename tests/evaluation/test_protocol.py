@@ -8,6 +8,7 @@ from gaft.evaluation.features import FeatureTable, synthetic_feature_table
 from gaft.evaluation.protocol import ProtocolConfig, ProtocolError, run_protocol
 from gaft.evaluation.splits import LosoSplitter, grouped_stratified_folds
 from gaft.heads import ProbeConfig
+from gaft.reproducibility import Comparison, compare_csv, compare_json
 
 FAST = ProbeConfig(steps=80, lr=5e-2)
 SMALL = {"positives": {"log": 12, "protrusion": 10}, "normals": 150, "variants": 4, "dim": 16}
@@ -110,6 +111,7 @@ def test_grouped_stratified_folds_balance_classes():
     assert np.ptp(np.bincount(fold[labels == 0], minlength=5)) <= 1
 
 
+@pytest.mark.numerics
 def test_interrupted_run_writes_the_same_results(tmp_path):
     table = _table(seed=4)
     _run(table, tmp_path / "straight", repetitions=4, chunk=3)
@@ -117,15 +119,20 @@ def test_interrupted_run_writes_the_same_results(tmp_path):
     assert len(_rows(tmp_path / "resumed")) == 4
     summary = _run(table, tmp_path / "resumed", repetitions=4, chunk=3)
     assert summary["repetitions_done"] == 4
-    assert (tmp_path / "straight" / "results.csv").read_bytes() == (tmp_path / "resumed" / "results.csv").read_bytes()
+    # The resumed run batched its repetitions as 0-1 then 2-3, the straight run as 0-2 then 3: another chunking
+    # sums the batched probes' floats in another order, so the contract promises the counts exactly (this
+    # table's scores lie away from the thresholds) and the floats within its tolerance, not the bytes.
+    found = Comparison()
+    assert not compare_csv(tmp_path / "resumed" / "results.csv", tmp_path / "straight" / "results.csv", found)
     straight = json.loads((tmp_path / "straight" / "summary.json").read_text())
-    assert straight["metrics"] == summary["metrics"]
+    assert not compare_json(summary["metrics"], straight["metrics"], "metrics", found)
     with pytest.raises(ProtocolError, match=r"folds: recorded 5, requested 4"):
         _run(table, tmp_path / "resumed", repetitions=4, chunk=3, folds=4)
     with pytest.raises(ProtocolError, match="features"):
         _run(_table(seed=5), tmp_path / "resumed", repetitions=4, chunk=3)
 
 
+@pytest.mark.numerics
 def test_batched_protocol_matches_the_sequential_oracle(tmp_path):
     table = _table(signal="shared", seed=2, dim=8, variants=2, normals=90, strength=1.0)
     cfg = ProbeConfig(steps=40, lr=5e-2)

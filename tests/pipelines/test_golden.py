@@ -1,16 +1,19 @@
-"""Golden test: a tiny version of the demo study gives the same results and report tables as recorded.
+"""Golden test: a tiny version of the demo study gives the recorded results and report tables, within the
+reproducibility contract.
 
 The files under ``tests/pipelines/golden/`` were written by this test (``GAFT_WRITE_GOLDEN=1 pytest
-tests/pipelines/test_golden.py``) before the architecture change of the modules, pipelines and commands; a
-refactoring that changes no result leaves them valid. Every ``results.csv`` of the study (frozen,
-supervised, two GAFT entries) and the report's table CSVs are compared cell by cell: text and integers
-exactly, floats within 1e-9 (the same machine kind gives the same bits; the tolerance only absorbs
-formatting).
+tests/pipelines/test_golden.py``) on a 2-core Intel Xeon before the architecture change of the modules,
+pipelines and commands; a refactoring that changes no result leaves them valid. Every ``results.csv`` of the
+study (frozen, supervised, two GAFT entries) and the report's table CSVs are compared cell by cell under the
+contract of :mod:`gaft.reproducibility`: counts, labels, scenario names and split ids exactly (this study's
+thresholds lie far from every held-out score, so no count sits on a near-tie), floats (thresholds, means,
+interval ends) within ``RESULTS_RTOL`` — another CPU or thread count moves the trained runs' thresholds by
+about 1e-4 relative (docs/method.md §15). ``make test`` runs this test a second time with one thread and
+PyTorch's non-vectorised kernels.
 """
 
 from __future__ import annotations
 
-import csv
 import os
 import shutil
 from pathlib import Path
@@ -20,6 +23,7 @@ import yaml
 from synth_fixtures import tiny_dataset
 
 from gaft.cli import main
+from gaft.reproducibility import Comparison, compare_csv
 
 REPO = Path(__file__).resolve().parents[2]
 GOLDEN = Path(__file__).resolve().parent / "golden"
@@ -73,36 +77,8 @@ RESULTS = {
 }
 
 
-def _rows(path: Path) -> list[dict[str, str]]:
-    with path.open(newline="") as handle:
-        return list(csv.DictReader(handle))
-
-
-def _same_cell(a: str, b: str) -> bool:
-    if a == b:
-        return True
-    try:
-        return abs(float(a) - float(b)) <= 1e-9 * max(1.0, abs(float(b)))
-    except ValueError:
-        return False
-
-
-def _compare(produced: Path, recorded: Path) -> list[str]:
-    """Cells of the recorded columns; columns added since the recording (event level) are allowed after them."""
-    got, want = _rows(produced), _rows(recorded)
-    if len(got) != len(want):
-        return [f"{produced.name}: {len(got)} rows, recorded {len(want)}"]
-    problems = []
-    for i, (g, w) in enumerate(zip(got, want)):
-        if list(g)[: len(w)] != list(w):
-            problems.append(f"{produced}: columns {list(g)} do not begin with the recorded {list(w)}")
-            break
-        problems += [f"{produced}, row {i + 1}, {k}: {g[k]!r} != recorded {w[k]!r}" for k in w
-                     if not _same_cell(g[k], w[k])]
-    return problems
-
-
-def test_demo_study_matches_the_recorded_results(tmp_path_factory):
+def run_golden_study(tmp_path_factory) -> Path:
+    """The golden study run once into a fresh folder; returns its output folder."""
     root = tiny_dataset(tmp_path_factory)
     work = tmp_path_factory.mktemp("golden")
     out = work / "study"
@@ -114,6 +90,13 @@ def test_demo_study_matches_the_recorded_results(tmp_path_factory):
         assert main(["study", "--config", str(file)]) == 0
     finally:
         os.chdir(cwd)
+    return out
+
+
+@pytest.mark.e2e
+@pytest.mark.numerics
+def test_demo_study_matches_the_recorded_results(golden_run):
+    out = golden_run
     produced = {f"{name}.results.csv": out / rel for name, rel in RESULTS.items()}
     produced.update({name: out / "report" / name for name in TABLES})
     if os.environ.get("GAFT_WRITE_GOLDEN"):
@@ -121,7 +104,8 @@ def test_demo_study_matches_the_recorded_results(tmp_path_factory):
         for name, path in produced.items():
             shutil.copyfile(path, GOLDEN / name)
         pytest.skip(f"golden files written to {GOLDEN}")
-    problems = []
+    found, problems = Comparison(), []
     for name, path in produced.items():
-        problems += _compare(path, GOLDEN / name)
+        problems += compare_csv(path, GOLDEN / name, found)
+    print(f"golden: largest relative difference {found.largest:.3g} ({found.largest_at})")
     assert not problems, "\n".join(problems[:20])

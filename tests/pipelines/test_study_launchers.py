@@ -25,14 +25,15 @@ from gaft.pipelines.study import (
     parse_study,
     plan_study,
     read_log,
-    run_study,
     step_state,
 )
 from gaft.pipelines.study.launch.local import local_pins, schedule, visible_devices
 from gaft.pipelines.study.launch.slurm import executor_parameters
+from gaft.reproducibility import compare_trees
 
 pytestmark = pytest.mark.usefixtures("plain_argv")
-# what a launcher must leave identical, byte for byte
+# what a launcher must leave equal under the reproducibility contract (within its tolerance: another launcher
+# gives a step another thread count, and float sums change with it)
 COMPARED = ("frozen_rollout/loso/results.csv", "gaft_qkv/run0/loso/results.csv",
             "gaft_qkv/run0/stage1/checkpoints/best.adapter.safetensors",
             "gaft_qkv/run0/stage1/checkpoints/last.adapter.safetensors")
@@ -56,17 +57,16 @@ def root(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def sequential(root, tmp_path_factory):
-    """The tiny study run one step after another (the default launcher): the reference files."""
-    out = tmp_path_factory.mktemp("sequential") / "study"
-    outcome = run_study(parse_study(_tiny(out, root), "tiny.yaml"), report=False)
-    assert outcome.complete
-    return out
+def sequential(golden_run):
+    """The golden study, run one step after another (the default launcher): the reference files. Its
+    frozen and GAFT QKV steps are those of :func:`_tiny` (the same configs and seeds)."""
+    return golden_run
 
 
 def _same_files(a: Path, b: Path) -> None:
-    for rel in COMPARED:
-        assert (a / rel).read_bytes() == (b / rel).read_bytes(), rel
+    found = compare_trees(a, b, COMPARED)
+    print(f"launcher vs sequential: {found.summary()}")
+    assert found.ok, "\n".join(found.differences)
 
 
 # plan, settings, slots: no step runs ---------------------------------------------------------------
@@ -181,6 +181,8 @@ def test_schedule_holds_back_only_what_depends_on_a_failed_step(tmp_path):
 # the tiny study, run -----------------------------------------------------------------------------
 
 
+@pytest.mark.e2e
+@pytest.mark.numerics
 def test_parallel_two_gives_the_sequential_files(root, sequential, tmp_path):
     out = tmp_path / "study"
     file = _write(tmp_path / "tiny.yaml", _tiny(out, root))
@@ -192,6 +194,8 @@ def test_parallel_two_gives_the_sequential_files(root, sequential, tmp_path):
     assert ran.index("gaft_qkv/run0/stage1") < ran.index("gaft_qkv/run0/loso")
 
 
+@pytest.mark.e2e
+@pytest.mark.numerics
 def test_submitit_local_executor_keeps_the_order_and_resubmits_only_the_failed_step(root, sequential, tmp_path,
                                                                                     capsys):
     pytest.importorskip("submitit", reason="the optional extra 'cluster' (submitit) is not installed")

@@ -23,6 +23,7 @@ from gaft.evaluation.protocol import RESULT_COLUMNS, ProtocolConfig, ProtocolErr
 from gaft.evaluation.splits import LosoSplitter
 from gaft.modules.supervised import SupervisedAdaptation
 from gaft.pipelines.supervised import LEAKAGE_CAVEAT, SupervisedBaseline, instantiate, pair_seed
+from gaft.reproducibility import RESULTS_RTOL, relative_difference
 
 REPO = Path(__file__).resolve().parents[2]
 BASELINES = REPO / "configs" / "baselines"
@@ -125,6 +126,7 @@ def _frames(table: FeatureTable) -> FeatureTable:
                         table.frame_id, meta={"method": "per_split"})
 
 
+@pytest.mark.numerics
 def test_per_split_features_give_the_confusions_of_the_shared_table(tmp_path):
     table = synthetic_feature_table({"a": 8, "b": 7}, normals=60, variants=3, dim=8, signal="shared", seed=1)
     cfg = ProtocolConfig(repetitions=3, folds=3, chunk=3, progress=False, tensorboard=False)
@@ -139,10 +141,15 @@ def test_per_split_features_give_the_confusions_of_the_shared_table(tmp_path):
                        method_settings={"x": 1})
     assert calls == [(r, d) for r in range(3) for d in range(2)]
     assert list((tmp_path / "per" / "tensorboard").glob("events.out.tfevents.*"))
+    # One split at a time against three repetitions batched: the probes' float sums run in another order, so
+    # the contract promises agreement within its tolerance, not bits (gaft.reproducibility). The counts are
+    # exact: this table's signal puts every held-out score far from the threshold.
     a, b = read_results(tmp_path / "shared" / "results.csv"), read_results(tmp_path / "per" / "results.csv")
     for column in ("repetition", "direction", "split_id", "tp", "fp", "fn", "tn"):
         assert [r[column] for r in a] == [r[column] for r in b], column
-    assert per["metrics"]["f2"]["mean"] == pytest.approx(shared["metrics"]["f2"]["mean"], abs=1e-9)
+    for x, y in zip(a, b):
+        assert relative_difference(float(x["threshold"]), float(y["threshold"])) <= RESULTS_RTOL
+    assert per["metrics"]["f2"]["mean"] == pytest.approx(shared["metrics"]["f2"]["mean"], abs=1e-6)
     assert set(per) == set(shared) and per["method"] == "per_split"
 
 

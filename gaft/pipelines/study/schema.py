@@ -64,6 +64,7 @@ from typing import Any
 
 import yaml
 
+from gaft.config_files import resolve_config
 from gaft.errors import UserError
 from gaft.evaluation.protocol import ProtocolConfig, ProtocolError
 
@@ -237,13 +238,14 @@ def _seeds(value: Any, where: str) -> tuple[int, ...]:
 
 
 def _paths(value: Any, where: str) -> tuple[str, ...]:
+    """Config files, each resolved by name (``configs/...`` also from an installed package)."""
     if value is None:
         return ()
     if isinstance(value, str):
-        return (value,)
+        return (resolve_config(value),)
     if not isinstance(value, list) or not all(isinstance(v, str) and v for v in value):
         raise StudyError(f"{where}: expected a config file or a list of config files, got {value!r}")
-    return tuple(value)
+    return tuple(resolve_config(v) for v in value)
 
 
 def _mapping(value: Any, where: str, known: set[str] | None = None) -> dict[str, Any]:
@@ -352,12 +354,12 @@ def _method(raw: Any, where: str) -> Method:
         name=name,
         kind=kind,
         id=entry_id,
-        probe=raw.get("probe"),
+        probe=None if raw.get("probe") is None else resolve_config(raw["probe"]),
         probe_overrides=_values(raw.get("probe_overrides"), f"{where}.probe_overrides"),
         stage1=_paths(raw.get("stage1"), f"{where}.stage1"),
         stage1_overrides=_values(raw.get("stage1_overrides"), f"{where}.stage1_overrides"),
         stage1_of=raw.get("stage1_of"),
-        config=raw.get("config"),
+        config=None if raw.get("config") is None else resolve_config(raw["config"]),
         overrides=_values(raw.get("overrides"), f"{where}.overrides"),
         group=group,
         setting=setting,
