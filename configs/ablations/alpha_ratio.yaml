@@ -9,10 +9,11 @@
 #            --data.root TRAVERSAL_DIR --model.backbone.weights FILE --seed_everything 0
 #   gaft test --config configs/probe/gaft.yaml --data.root HAZARD_DIR --model.backbone.weights FILE \
 #            --model.adapter runs/gaft_qkv_alpha_ratio/version_0/checkpoints/best.adapter.safetensors \
-#            --model.run 0 --model.method gaft_qkv --model.group alpha --model.setting ratio \
+#            --model.run 0 --model.method gaft_qkv \
 #            --model.out_dir 'runs/probe/{method}_alpha_ratio/run{run}'
 model:
   init_args:
+    ablation: {group: alpha, setting: "ratio"}  # recorded in the adapter files; gaft test reads it
     adapter:
       init_args:
         alpha_mode: ratio

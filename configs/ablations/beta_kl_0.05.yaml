@@ -6,10 +6,11 @@
 #            --data.root TRAVERSAL_DIR --model.backbone.weights FILE --seed_everything 0
 #   gaft test --config configs/probe/gaft.yaml --data.root HAZARD_DIR --model.backbone.weights FILE \
 #            --model.adapter runs/gaft_qkv_beta_kl_0.05/version_0/checkpoints/best.adapter.safetensors \
-#            --model.run 0 --model.method gaft_qkv --model.group beta_kl --model.setting 0.05 \
+#            --model.run 0 --model.method gaft_qkv \
 #            --model.out_dir 'runs/probe/{method}_beta_kl_0.05/run{run}'
 model:
   init_args:
+    ablation: {group: beta_kl, setting: "0.05"}  # recorded in the adapter files; gaft test reads it
     beta_kl: 0.05
 trainer:
   logger:

@@ -7,8 +7,11 @@
 #            --data.root TRAVERSAL_DIR --model.backbone.weights FILE --seed_everything 0
 #   gaft test --config configs/probe/gaft.yaml --data.root HAZARD_DIR --model.backbone.weights FILE \
 #            --model.adapter runs/gaft_qkv_prior_fixed_plane/version_0/checkpoints/best.adapter.safetensors \
-#            --model.run 0 --model.method gaft_qkv --model.group prior --model.setting fixed_plane \
+#            --model.run 0 --model.method gaft_qkv \
 #            --model.out_dir 'runs/probe/{method}_prior_fixed_plane/run{run}'
+model:
+  init_args:
+    ablation: {group: prior, setting: "fixed_plane"}  # recorded in the adapter files; gaft test reads it
 data:
   init_args:
     prior:

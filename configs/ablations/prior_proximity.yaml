@@ -7,8 +7,11 @@
 #            --data.root TRAVERSAL_DIR --model.backbone.weights FILE --seed_everything 0
 #   gaft test --config configs/probe/gaft.yaml --data.root HAZARD_DIR --model.backbone.weights FILE \
 #            --model.adapter runs/gaft_qkv_prior_proximity/version_0/checkpoints/best.adapter.safetensors \
-#            --model.run 0 --model.method gaft_qkv --model.group prior --model.setting proximity \
+#            --model.run 0 --model.method gaft_qkv \
 #            --model.out_dir 'runs/probe/{method}_prior_proximity/run{run}'
+model:
+  init_args:
+    ablation: {group: prior, setting: "proximity"}  # recorded in the adapter files; gaft test reads it
 data:
   init_args:
     prior:

@@ -6,10 +6,11 @@
 #            --data.root TRAVERSAL_DIR --model.backbone.weights FILE --seed_everything 0
 #   gaft test --config configs/probe/gaft.yaml --data.root HAZARD_DIR --model.backbone.weights FILE \
 #            --model.adapter runs/gaft_qkv_rank_32/version_0/checkpoints/best.adapter.safetensors \
-#            --model.run 0 --model.method gaft_qkv --model.group rank --model.setting 32 \
+#            --model.run 0 --model.method gaft_qkv \
 #            --model.out_dir 'runs/probe/{method}_rank_32/run{run}'
 model:
   init_args:
+    ablation: {group: rank, setting: "32"}  # recorded in the adapter files; gaft test reads it
     adapter:
       init_args:
         r: 32

@@ -60,6 +60,9 @@ class GeoAnchoredAdaptation(pl.LightningModule):
         preview_every_n_steps: every N optimiser steps, log the image grid RGB | M* | R of a fixed set of
             validation frames to TensorBoard (0: never).
         preview_frames: how many frames the grid shows.
+        ablation: the Table 3 row this fit is, ``{group: beta_kl, setting: "0.01"}`` (set by
+            ``configs/ablations/*.yaml``); recorded in every adapter file, so that Stage 2 reads the row from the
+            adapter instead of ``--model.group``/``--model.setting`` flags.
     """
 
     def __init__(
@@ -74,6 +77,7 @@ class GeoAnchoredAdaptation(pl.LightningModule):
         betas: tuple[float, float] = (0.9, 0.999),
         preview_every_n_steps: int = 0,
         preview_frames: int = 4,
+        ablation: dict[str, Any] | None = None,
     ) -> None:
         super().__init__()
         backbone, adapter = _backbone_config(backbone), _adapter(adapter)
@@ -95,7 +99,7 @@ class GeoAnchoredAdaptation(pl.LightningModule):
             "backbone": asdict(backbone), "adapter": adapter.class_spec(), "beta_kl": float(beta_kl), "lr": float(lr),
             "weight_decay": float(weight_decay), "warmup_frac": float(warmup_frac), "min_lr_frac": float(min_lr_frac),
             "betas": [float(b) for b in betas], "preview_every_n_steps": int(preview_every_n_steps),
-            "preview_frames": int(preview_frames),
+            "preview_frames": int(preview_frames), "ablation": _ablation(ablation),
         })
         self.backbone_config = backbone
         self.backbone = backbone.build()
@@ -104,6 +108,7 @@ class GeoAnchoredAdaptation(pl.LightningModule):
         self.beta_kl, self.lr, self.weight_decay = float(beta_kl), float(lr), float(weight_decay)
         self.warmup_frac, self.min_lr_frac, self.betas = float(warmup_frac), float(min_lr_frac), tuple(betas)
         self.preview_every_n_steps, self.preview_frames = int(preview_every_n_steps), int(preview_frames)
+        self.ablation = _ablation(ablation)
         self.strict_loading = False  # checkpoints hold the adapter only: the frozen backbone comes from its config
         self._excluded: Counter[str] = Counter()
         self._seen = 0
@@ -250,6 +255,8 @@ class GeoAnchoredAdaptation(pl.LightningModule):
     def export_adapter(self, path: str | Path, **training: Any) -> Path:
         """Write the adapter alone (safetensors + JSON) for Stage 2; see :mod:`gaft.adapters.io`."""
         facts = {"global_step": self.global_step, "epoch": self.current_epoch, **training}
+        if self.ablation is not None:
+            facts["ablation"] = self.ablation  # read back by gaft.pipelines.hazard.recorded_ablation
         return save_adapter(path, self.adapter, self.backbone_config, weights_sha256=self.weights_sha256,
                             training=facts)
 
@@ -261,6 +268,15 @@ class GeoAnchoredAdaptation(pl.LightningModule):
         from gaft.modules.preview import RolloutPreview
 
         return [RolloutPreview(self.preview_every_n_steps, self.preview_frames)]
+
+
+def _ablation(value: Mapping[str, Any] | None) -> dict[str, str] | None:
+    """``{"group", "setting"}`` as strings (how Table 3 keys a row), or None; anything else is refused."""
+    if value is None:
+        return None
+    if not isinstance(value, Mapping) or set(value) != {"group", "setting"} or None in value.values():
+        raise ValueError(f"model.ablation must be {{group: NAME, setting: VALUE}} (a Table 3 row), got {value!r}")
+    return {"group": str(value["group"]), "setting": str(value["setting"])}
 
 
 def _backbone_config(value: BackboneConfig | Mapping[str, Any]) -> BackboneConfig:

@@ -97,8 +97,8 @@ def hazard_evaluation(
     Args:
         method, protocol, run, out_dir, cache_dir, group, setting: the run settings (:class:`Stage2Settings`).
             Give several evaluations of one backbone the same ``cache_dir`` (a study does) so that they share
-            one backbone forward. Without ``group``/``setting``, an adapter file that records its ablation
-            (``ablation: {group, setting}`` in its JSON) gives them; a flag only overrides.
+            one backbone forward. Without ``group``/``setting``, the adapter file's recorded ablation gives
+            them (:func:`recorded_ablation`); the flags only override.
         backbone, adapter, pooling, require_adapter: the model
             (:class:`gaft.modules.extractor.HazardFeatureExtractor`).
     """
@@ -113,11 +113,19 @@ def hazard_evaluation(
 
 
 def recorded_ablation(adapter_file: str | Path) -> tuple[str | None, str | None]:
-    """``(group, setting)`` recorded in an adapter file's JSON (``ablation``), or ``(None, None)``."""
+    """``(group, setting)`` of the Table 3 row an adapter file records, or ``(None, None)``.
+
+    Stage 1 writes it under ``training.ablation`` (``model.ablation`` of ``configs/ablations/*.yaml``,
+    :class:`gaft.modules.stage1.GeoAnchoredAdaptation`). A missing or unreadable file is left to the
+    extractor, which names it.
+    """
     from gaft.adapters.io import read_adapter_record
 
-    ablation = read_adapter_record(adapter_file).get("ablation") or {}
-    if not ablation:
+    try:
+        ablation = (read_adapter_record(adapter_file).get("training") or {}).get("ablation")
+    except (OSError, ValueError):
+        return None, None
+    if not isinstance(ablation, dict) or ablation.get("group") is None or ablation.get("setting") is None:
         return None, None
     return str(ablation["group"]), str(ablation["setting"])
 

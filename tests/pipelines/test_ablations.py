@@ -59,10 +59,14 @@ def test_an_ablation_file_overrides_one_value_and_the_model_uses_it(group, setti
     path = ABLATIONS / f"{group}_{setting}.yaml"
     leaves = _leaves(yaml.safe_load(path.read_text()))
     assert leaves.pop(LOGGER_NAME) == f"gaft_qkv_{group}_{setting}"
+    # the Table 3 row, recorded in the adapter files for Stage 2
+    assert (leaves.pop("model.init_args.ablation.group"), leaves.pop("model.init_args.ablation.setting")) == \
+        (group, setting)
     assert "stacked on configs/gaft/qkv.yaml" in path.read_text()  # the config test stacks it the same way
     cli = _instantiate(BASE, path)
     model, data = cli.model, cli.datamodule
     base = _instantiate(BASE)
+    assert model.ablation == {"group": group, "setting": setting} and base.model.ablation is None
     assert cli.trainer.logger.name == f"gaft_qkv_{group}_{setting}"
     if group == "beta_kl":
         assert leaves == {"model.init_args.beta_kl": float(setting)}
@@ -128,3 +132,29 @@ def test_stage2_records_the_ablation_for_table3(tmp_path, one_thread):
 
     with pytest.raises(ValueError, match="model.group and model.setting go together"):
         hazard_evaluation("gaft_qkv", backbone=backbone, group="rank")
+
+
+def test_stage2_reads_the_ablation_from_the_adapter_file_and_a_flag_overrides(tmp_path):
+    """An ablation's adapter records its Table 3 row: gaft test needs no --model.group/--model.setting."""
+    from gaft.adapters import LoRAQKV
+    from gaft.adapters.io import read_adapter_record
+    from gaft.backbone import BackboneConfig
+    from gaft.modules.stage1 import GeoAnchoredAdaptation
+    from gaft.pipelines.hazard import hazard_evaluation
+
+    backbone = BackboneConfig(name="tiny", img_size=42)
+    module = GeoAnchoredAdaptation(backbone, LoRAQKV(r=8), beta_kl=0.05, lr=1e-3, weight_decay=0.0,
+                                   warmup_frac=0.0, ablation={"group": "rank", "setting": 8})
+    file = module.export_adapter(tmp_path / "best.adapter.safetensors")
+    assert read_adapter_record(file)["training"]["ablation"] == {"group": "rank", "setting": "8"}
+    read = hazard_evaluation("gaft_qkv", backbone=backbone, adapter=str(file), run=0)
+    assert read.evaluation.ablation == {"group": "rank", "setting": "8"}
+    flagged = hazard_evaluation("gaft_qkv", backbone=backbone, adapter=str(file), run=0, group="rank",
+                                setting="16")
+    assert flagged.evaluation.ablation == {"group": "rank", "setting": "16"}
+    plain = GeoAnchoredAdaptation(backbone, LoRAQKV(r=8), beta_kl=0.05, lr=1e-3, weight_decay=0.0, warmup_frac=0.0)
+    other = plain.export_adapter(tmp_path / "plain.adapter.safetensors")
+    assert hazard_evaluation("gaft_qkv", backbone=backbone, adapter=str(other)).evaluation.ablation == {}
+    with pytest.raises(ValueError, match="model.ablation must be"):
+        GeoAnchoredAdaptation(backbone, LoRAQKV(r=8), beta_kl=0.05, lr=1e-3, weight_decay=0.0, warmup_frac=0.0,
+                              ablation={"group": "rank"})
