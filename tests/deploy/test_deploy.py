@@ -159,6 +159,20 @@ def test_probe_fit_loso_reuses_the_cached_features_and_warns_about_scale(setup, 
     assert record["threshold_by"] == "loso" and "another scale" in record["threshold_rule"]["warning"]
 
 
+def test_probe_fit_refuses_an_out_that_is_a_file_before_extracting(setup, tmp_path, monkeypatch, capsys):
+    from gaft.backbone import VisionTransformer
+
+    def no_forward(*args, **kwargs):
+        raise AssertionError("the features were extracted before --out was checked")
+
+    monkeypatch.setattr(VisionTransformer, "forward", no_forward)
+    out = tmp_path / "a_file"
+    out.write_text("not a folder")
+    assert main(_fit_args(setup["hazard"], out, tmp_path / "cache", setup["adapter"])) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"gaft probe fit: --out {out}: is a file, not a folder"]
+
+
 # the bundle -------------------------------------------------------------------------------------
 
 
