@@ -229,13 +229,14 @@ def fit_deployable_probe(
                                                 "mean_lead_frames", "false_alarms_per_1k", "false_alarms",
                                                 "normal_frames", "events")}}
     ratio = estimate["scale_ratio"]
-    if threshold_by == "loso" or not 1 / SCALE_WARNING_RATIO <= ratio <= SCALE_WARNING_RATIO:
-        rule["warning"] = (f"the held-out scores the threshold was chosen on spread {ratio:.3g}x the final probe's "
-                           "on the same rows" + (": each loso probe is trained on one scenario and part of the "
-                                                 "normals, and its logits live on another scale than the final "
-                                                 "probe's" if threshold_by == "loso" else "")
-                           + "; the deployed alarm rate may differ from the estimate (threshold_by cv is "
-                             "scale-consistent)")
+    spread = f"the held-out scores spread {ratio:.3g}x the final probe's on the same rows"
+    if threshold_by == "loso":
+        rule["warning"] = ("threshold_by loso: each loso probe is trained on one scenario and part of the normals, "
+                           f"so its logits may live on another scale than the final probe's ({spread}); the "
+                           "deployed alarm rate may differ from the estimate (threshold_by cv is scale-consistent)")
+    elif not 1 / SCALE_WARNING_RATIO <= ratio <= SCALE_WARNING_RATIO:
+        rule["warning"] = f"{spread}: the deployed alarm rate may differ from the estimate"
+    if "warning" in rule:
         warnings.warn(rule["warning"], ThresholdScaleWarning, stacklevel=2)
     weight, bias = fold_probe(final)
     fitted = DeployableProbe(

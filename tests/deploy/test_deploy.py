@@ -13,6 +13,7 @@ import pytest
 import torch
 from test_hazard_datamodule import make_hazard_set
 
+from gaft.adapters import ADAPTERS
 from gaft.adapters.io import backbone_record, load_adapter, save_adapter
 from gaft.backbone import BackboneConfig
 from gaft.cli import main
@@ -33,7 +34,6 @@ from gaft.evaluation.metrics import best_threshold
 from gaft.evaluation.protocol import ProtocolConfig, evaluate_chunk
 from gaft.evaluation.splits import LosoSplitter
 from gaft.heads.probe import ProbeConfig
-from gaft.registry import ADAPTERS
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs" / "probe"
 SIZE = 42
@@ -154,7 +154,7 @@ def test_probe_fit_loso_reuses_the_cached_features_and_warns_about_scale(setup, 
                           "loso")) == 0
     captured = capsys.readouterr()
     assert "features from the cache" in captured.out
-    assert "warning: the held-out scores the threshold was chosen on spread" in captured.err
+    assert "warning: threshold_by loso: each loso probe is trained on one scenario" in captured.err
     record = load_probe(out).record
     assert record["threshold_by"] == "loso" and "another scale" in record["threshold_rule"]["warning"]
 
