@@ -118,10 +118,11 @@ class BagEvents(_Collect):
     def finish(self, run: Run) -> dict[str, Any]:
         a = self.arrays()
         rows, label, sequence = self.labelled()
-        per_event = [{"line": e.line, "time": e.time_ns / 1e9, "scenario": e.scenario,
-                      "sequence": f"{self.bag}_{e.scenario}_{k:02d}", "frames": int((sequence == f"{self.bag}_"
-                                                                                    f"{e.scenario}_{k:02d}").sum())}
-                     for k, e in enumerate(self.events, 1)]
+        per_event = []
+        for k, e in enumerate(self.events, 1):
+            name = f"{self.bag}_{e.scenario}_{k:02d}"
+            per_event.append({"line": e.line, "time": e.time_ns / 1e9, "scenario": e.scenario, "sequence": name,
+                              "frames": int((sequence == name).sum())})
         extra = {**self.settings, "frames_detected": int(len(a["above"])), "interventions": per_event}
         return write_events(run, a["above"].astype(bool)[rows], label, sequence, a["timestamp"][rows],
                             self.unreadable, extra)
