@@ -281,8 +281,8 @@ def read_bundle(path: str | os.PathLike) -> Bundle:
     if side.is_file():
         try:
             written = json.loads(side.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as err:
-            raise BundleError(f"{side} is not valid JSON ({err})") from err
+        except (json.JSONDecodeError, UnicodeDecodeError, OSError) as err:
+            raise BundleError(f"{side} is not a readable JSON record ({err})") from err
         if record is None:
             record, source = written, side
         elif written != record:  # the header travels with the tensors: an edited JSON would describe other ones
@@ -318,7 +318,10 @@ def _check_graphs(bundle: Bundle) -> None:
         if not path.is_file():
             raise BundleError(f"{path}: missing, although the bundle's record describes it; re-export with "
                               "'gaft export'")
-        digest = file_sha256(path)
+        try:
+            digest = file_sha256(path)
+        except OSError as err:
+            raise BundleError(f"{path}: cannot be read ({err})") from err
         if digest != bundle.record[key]["sha256"]:
             raise BundleError(f"{path}: sha256 {digest[:12]}… differs from the {bundle.record[key]['sha256'][:12]}… "
                               f"recorded in {RECORD_FILE} (replaced or damaged after the export); re-export with "
@@ -351,7 +354,7 @@ def build_network(bundle: Bundle, device: str | torch.device = "cpu") -> Detecto
         raise BundleError(f"{bundle.source}: backbone.architecture does not describe a gaft ViT ({err})") from err
     kept = (record.get("adapter") or {}).get("kept")
     if kept:
-        from gaft.registry import ADAPTERS
+        from gaft.adapters import ADAPTERS
 
         try:
             ADAPTERS.build(kept).inject(backbone)

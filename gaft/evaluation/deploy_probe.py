@@ -315,9 +315,12 @@ def _read_records(weights: Path) -> tuple[dict[str, Any], Path]:
     side = weights.with_suffix(".json")
     try:
         written = json.loads(side.read_text()) if side.is_file() else None
+    except (json.JSONDecodeError, UnicodeDecodeError, OSError) as err:
+        raise ProbeFileError(f"{side}: not a readable JSON record ({err})") from err
+    try:
         record = json.loads(header) if header is not None else None
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise ProbeFileError(f"{side if written is None else weights}: the record is not valid JSON ({err})") from err
+    except json.JSONDecodeError as err:
+        raise ProbeFileError(f"{weights}: the record in its header is not valid JSON ({err})") from err
     if record is None and written is None:
         raise ProbeFileError(f"{weights}: no probe record (neither {side.name} nor a header record)")
     if record is not None and written is not None and record != written:

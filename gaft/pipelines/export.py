@@ -30,7 +30,6 @@ from typing import Any
 import torch
 
 from gaft.adapters.io import backbone_record, load_adapter
-from gaft.adapters.lora import LoRAAdapter
 from gaft.backbone import BackboneConfig
 from gaft.data.preprocess import IMAGENET_MEAN, IMAGENET_STD
 from gaft.deploy.bundle import (
@@ -96,13 +95,15 @@ def build_network(backbone: BackboneConfig, adapter_file: str | Path | None, pro
         provenance = adapter_provenance(adapter_file)
         entry = {"file": provenance["file"], "sha256": provenance["sha256"],
                  "num_parameters": provenance["num_parameters"], "kept": None, "merged": None}
-        if isinstance(adapter, LoRAAdapter) and merge:
+        if adapter.mergeable and merge:  # the Adapter contract decides, not the class
             adapter.merge()
             entry["merged"] = adapter.config()
             model = adapter.remove()  # the original linears, now holding W + α·B A
         else:
             entry["kept"] = adapter.config()
             model = adapter.backbone
+    if probe.dim != model.embed_dim:
+        raise ExportError(f"{probe.source}: the probe has dim {probe.dim}, the backbone's width is {model.embed_dim}")
     network = DetectorNetwork(model, torch.from_numpy(probe.weight.copy()), torch.tensor([probe.bias]), probe.pooling)
     network.requires_grad_(False)
     return network.eval(), entry

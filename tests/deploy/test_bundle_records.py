@@ -97,6 +97,18 @@ def test_a_probe_json_that_differs_from_the_weights_header_is_refused(made, tmp_
     assert load_probe(copy).threshold == 0.25
 
 
+def test_a_truncated_probe_json_and_a_probe_of_another_width_are_one_line(made, tmp_path):
+    copy = tmp_path / "probe"
+    shutil.copytree(made / "probe", copy)
+    (copy / "probe.json").write_text((copy / "probe.json").read_text()[:50])
+    with pytest.raises(ProbeFileError, match=r"probe\.json: not a readable JSON record"):
+        load_probe(copy)
+    narrow = _rewrite(made / "probe", tmp_path / "narrow", "probe.safetensors", "probe.json",
+                      lambda r: r.update(dim=16), lambda t: t.update(weight=t["weight"][:16].clone()))
+    with pytest.raises(ExportError, match="the probe has dim 16, the backbone's width is 32"):
+        export_detector(tmp_path / "det", BACKBONE, narrow)
+
+
 @pytest.mark.parametrize("change, message", [
     (lambda r: r.update(threshold="high"), "key 'threshold': expected a finite number, got 'high'"),
     (lambda r: r.update(threshold=None), "key 'threshold': expected a finite number, got None"),

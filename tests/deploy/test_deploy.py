@@ -186,6 +186,9 @@ def test_bundle_probabilities_equal_the_deployable_probe_on_the_cached_features(
     clear = np.abs(logits - probe.threshold) > 1e-4
     np.testing.assert_array_equal(result.alarm[clear], (logits >= probe.threshold)[clear])
     assert detector.threshold == probe.threshold and detector.input_size == SIZE and detector.crop == 448
+    # the rule behind the threshold travels into the bundle, for gaft detect to print
+    assert detector.threshold_rule == probe.threshold_rule and detector.threshold_rule["rule"] == "cv"
+    assert detector.threshold_rule["measured"]["normal_frames"] == 18
     assert result.heatmap.shape == (30, 3, 3) and result.heatmap.min() >= 0.0 and result.heatmap.max() <= 1.0
     assert np.allclose(result.heatmap.reshape(30, -1).max(1), 1.0, atol=1e-6)  # min–max per frame
 
