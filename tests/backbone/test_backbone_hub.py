@@ -255,3 +255,40 @@ def test_hugging_face_cache_by_preset_name_and_hub_id(env, payload, monkeypatch)
 def test_unknown_name_lists_release_names(env):
     with pytest.raises(WeightsNotFoundError, match=r"neither a release name \(dinov2_vits14, .*dinov2_vitl14_reg\)"):
         BackboneConfig(name="tiny", weights="dinov2_vitg14").build()
+
+
+def test_hub_id_downloaded_by_huggingface_hub(env, payload, monkeypatch):
+    huggingface_hub = pytest.importorskip("huggingface_hub")
+    from huggingface_hub.errors import EntryNotFoundError
+
+    snapshot = env / "hf-download" / "snapshot"
+    asked = []
+
+    def fake_download(repo_id, filename, **kwargs):  # stands in for the network
+        asked.append(filename)
+        if filename == "model.safetensors":
+            raise EntryNotFoundError("no safetensors in this repository")
+        snapshot.mkdir(parents=True, exist_ok=True)
+        (snapshot / filename).write_bytes(payload if filename.endswith(".bin") else b"{}")
+        return str(snapshot / filename)
+
+    monkeypatch.setattr(huggingface_hub, "hf_hub_download", fake_download)
+    found = resolve.resolve_weights("facebook/dinov2-small")
+    assert (found.source, found.path, found.label) == ("hugging face hub", snapshot, "facebook/dinov2-small")
+    assert asked == ["model.safetensors", "pytorch_model.bin", "config.json"]
+
+
+def test_names_and_offline_are_command_line_values(env, payload):
+    from jsonargparse import ArgumentParser
+
+    file = cached_file(env)
+    file.parent.mkdir(parents=True)
+    file.write_bytes(payload)
+    parser = ArgumentParser()
+    parser.add_argument("--backbone", type=BackboneConfig, default=BackboneConfig())
+    args = parser.parse_args(["--backbone.name", "tiny", "--backbone.weights", "dinov2_vits14",
+                              "--backbone.offline", "true"])
+    instantiate = getattr(parser, "instantiate", None) or parser.instantiate_classes
+    config = instantiate(args).backbone
+    assert config == BackboneConfig(name="tiny", weights="dinov2_vits14", offline=True)
+    assert config.build().pos_embed_grid == (37, 37)  # from the torch hub cache, no path typed
