@@ -26,6 +26,7 @@ import sys
 import time
 import urllib.error
 import urllib.request
+import warnings
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -98,7 +99,10 @@ def check_lock(path: Path, *, source: str = "", accept_new: bool = False) -> str
             f"new file is intended, set {ACCEPT_ENV}=1 (or delete {lock}) and run again")
     record = {"file": path.name, "sha256": sha, "size": path.stat().st_size, "source": source,
               "locked": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-    atomic_write(lock, json.dumps(record, indent=1) + "\n")
+    try:
+        atomic_write(lock, json.dumps(record, indent=1) + "\n")
+    except OSError as exc:  # a read-only shared cache still serves; the records hold the hash anyway
+        warnings.warn(f"cannot write the weights lock {lock} ({exc}); {path.name} is used unlocked", stacklevel=2)
     return sha
 
 

@@ -292,3 +292,16 @@ def test_names_and_offline_are_command_line_values(env, payload):
     config = instantiate(args).backbone
     assert config == BackboneConfig(name="tiny", weights="dinov2_vits14", offline=True)
     assert config.build().pos_embed_grid == (37, 37)  # from the torch hub cache, no path typed
+
+
+def test_read_only_cache_is_used_unlocked(env, payload, monkeypatch):
+    file = cached_file(env)
+    file.parent.mkdir(parents=True)
+    file.write_bytes(payload)
+
+    def refuse(path, data):
+        raise PermissionError(13, "Permission denied", str(path))
+
+    monkeypatch.setattr(hub, "atomic_write", refuse)
+    with pytest.warns(UserWarning, match=r"cannot write the weights lock .*used unlocked"):
+        assert resolve.resolve_weights("dinov2_vits14", offline=True).path == file
