@@ -24,6 +24,7 @@ def run_one(script: Path) -> dict:
     cwd, argv = os.getcwd(), sys.argv
     threads = sys.modules["torch"].get_num_threads() if "torch" in sys.modules else None
     sys.argv = [str(script), "--smoke"]
+    sys.path.insert(0, str(script.parent))  # as for a script run by path: its folder's modules (bench/timing.py)
     try:
         with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
             runpy.run_path(str(script), run_name="__main__")
@@ -36,6 +37,7 @@ def run_one(script: Path) -> dict:
         err.write(traceback.format_exc())
     finally:
         sys.argv = argv
+        sys.path.remove(str(script.parent))
         os.chdir(cwd)
         if threads is not None:
             sys.modules["torch"].set_num_threads(threads)

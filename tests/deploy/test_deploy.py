@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from test_hazard_datamodule import make_hazard_set
+from hazard_fixtures import make_hazard_set
 
 from gaft.adapters import ADAPTERS
 from gaft.adapters.io import backbone_record, load_adapter, save_adapter

@@ -4,7 +4,7 @@ import lightning.pytorch as pl
 import numpy as np
 import pytest
 import torch
-from test_hazard_datamodule import make_hazard_set
+from hazard_fixtures import make_hazard_set
 
 from gaft.backbone import BackboneConfig, RandomInitWarning
 from gaft.data.hazard_datamodule import HazardDataModule
