@@ -32,8 +32,8 @@ def main() -> None:
     if args.smoke:
         args.backbone, args.img_size, args.batch, args.iters, args.warmup = "tiny", 42, 2, 1, 0
 
+    from gaft.adapters import ADAPTERS
     from gaft.backbone import PRESETS, RandomInitWarning, VisionTransformer, attention_rollout, build_backbone
-    from gaft.registry import ADAPTERS
 
     if args.threads:
         torch.set_num_threads(args.threads)

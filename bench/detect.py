@@ -52,13 +52,13 @@ def make_bundle(folder: Path, backbone_name: str, img_size: int, input_size: tup
     With ``onnx`` also ``detector.onnx`` and ``detector.int8.onnx`` (the fp32 graph quantised as ``gaft export
     --quantize int8`` does; the export gate needs a hazard set, so the bench measures its own agreement).
     """
+    from gaft.adapters import ADAPTERS
     from gaft.adapters.io import backbone_record, save_adapter
     from gaft.backbone import BackboneConfig
     from gaft.deploy.provenance import adapter_provenance, now
     from gaft.evaluation.deploy_probe import DeployableProbe, save_probe
     from gaft.pipelines.export import export_detector
     from gaft.pipelines.onnx_export import quantize_int8
-    from gaft.registry import ADAPTERS
 
     backbone = BackboneConfig(name=backbone_name, img_size=img_size)
     adapter = ADAPTERS.build("lora_qkv_mlp").inject(backbone.build())

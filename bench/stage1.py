@@ -34,10 +34,11 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def build_module(config_path: Path, backbone: str | None, adapter_name: str | None):
+    from gaft.adapters import ADAPTERS
     from gaft.adapters.base import Adapter
     from gaft.backbone import BackboneConfig, RandomInitWarning
     from gaft.modules import GeoAnchoredAdaptation
-    from gaft.registry import ADAPTERS, import_object
+    from gaft.registry import import_object
 
     args = dict(yaml.safe_load(config_path.read_text())["model"]["init_args"])
     spec = args.pop("adapter")

@@ -86,12 +86,6 @@ class Camera:
     width: int
     height: int
 
-    @classmethod
-    def from_matrix(cls, K: np.ndarray | list, width: int, height: int) -> Camera:
-        """From a row-major 3x3 matrix (skew ignored)."""
-        K = np.asarray(K, dtype=np.float64).reshape(3, 3)
-        return cls(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), int(width), int(height))
-
     def matrix(self) -> np.ndarray:
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 

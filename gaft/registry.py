@@ -1,9 +1,12 @@
-"""One registry class for adapters, priors and heads.
+"""One registry class for every kind of plugin (adapters, priors, backbones).
 
 A registry is a dict and a decorator (as in timm): ``@ADAPTERS.register("lora_qkv")`` records a
 class or factory by name, ``ADAPTERS.get(name)`` looks it up and fails with the list of known names.
-Third-party plugins declare entry points in the groups ``gaft.adapters``, ``gaft.priors`` and
-``gaft.heads``; they are discovered on first use and whenever a name is not found.
+Each registry lives in the package of what it holds, and that package's ``__init__`` imports its
+built-ins, which register themselves (``gaft.adapters.ADAPTERS``, ``gaft.priors.PRIORS``,
+``gaft.backbone.presets.BACKBONES``): importing the registry is importing its built-ins, a plain import
+that the layer test sees. Third-party plugins declare entry points in the registry's group
+(``gaft.adapters``, ``gaft.priors``, ...); they are discovered on first use and whenever a name is not found.
 """
 
 from __future__ import annotations
@@ -24,21 +27,18 @@ class RegistryError(UserError, KeyError):
 
 
 class Registry:
-    """Name → class or factory, filled by decorator, built-in modules and entry points.
+    """Name → class or factory, filled by decorator (built-ins) and entry points (plugins).
 
     Args:
         kind: singular noun used in messages ("adapter").
         group: entry-point group of third-party plugins ("gaft.adapters").
-        builtins: module imported on first use so that built-in entries register themselves.
     """
 
-    def __init__(self, kind: str, group: str, builtins: str | None = None) -> None:
+    def __init__(self, kind: str, group: str) -> None:
         self.kind = kind
         self.group = group
-        self._builtins = builtins
         self._entries: dict[str, Callable[..., Any]] = {}
         self._origin: dict[str, str] = {}
-        self._builtins_loaded = builtins is None
         self._scanned_entry_points: set[str] = set()
 
     # registration -------------------------------------------------------------------------
@@ -58,14 +58,8 @@ class Registry:
         self._origin[name] = origin
 
     # discovery ----------------------------------------------------------------------------
-    def _load_builtins(self) -> None:
-        if not self._builtins_loaded:
-            self._builtins_loaded = True
-            importlib.import_module(self._builtins)
-
     def refresh(self) -> None:
         """Scan the entry-point group again (after ``sys.path`` changed)."""
-        self._load_builtins()
         for ep in entry_points(group=self.group):
             key = f"{ep.name}={ep.value}"
             if key in self._scanned_entry_points:
@@ -93,7 +87,6 @@ class Registry:
         return self._origin[name]
 
     def __contains__(self, name: str) -> bool:
-        self._load_builtins()
         if name not in self._entries:
             self.refresh()
         return name in self._entries
@@ -146,7 +139,3 @@ def import_object(path: str) -> Any:
     except AttributeError as exc:
         raise RegistryError(f"class_path {path!r}: module {module_name!r} has no {attr!r}") from exc
 
-
-ADAPTERS = Registry("adapter", "gaft.adapters", builtins="gaft.adapters")
-PRIORS = Registry("prior", "gaft.priors", builtins="gaft.priors")
-HEADS = Registry("head", "gaft.heads", builtins="gaft.heads")

@@ -10,9 +10,11 @@ from gaft.adapters.base import Adapter, AdapterLayer, find_modules
 from gaft.adapters.lora import LoRAAdapter, LoRALinear
 from gaft.adapters.lora_qkv import LoRAQKV
 from gaft.adapters.lora_qkv_mlp import LoRAQKVMLP
+from gaft.adapters.registry import ADAPTERS
 from gaft.adapters.vpt_deep import DeepPrompts, VPTDeep
 
 __all__ = [
+    "ADAPTERS",
     "AdaptFormer",
     "Adapter",
     "AdapterLayer",

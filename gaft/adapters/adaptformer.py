@@ -13,7 +13,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from gaft.adapters.base import Adapter, AdapterLayer, find_modules
-from gaft.registry import ADAPTERS
+from gaft.adapters.registry import ADAPTERS
 
 
 class AdaptFormerMLP(AdapterLayer):

@@ -7,7 +7,13 @@ parameters trainable. The layers live inside the backbone, so ``backbone.to(devi
 carry them; the controller keeps references to switch them on and off and to read their parameters.
 
 Disabling is in place (:meth:`Adapter.disabled`), so the frozen reference is the same module with its
-adapters off, never a second copy of the backbone.
+adapters off, never a second copy of the backbone. An adapter whose update is a change of the frozen weights
+says so with ``mergeable = True`` and implements :meth:`Adapter.merge` (LoRA); export asks the contract, not
+the class.
+
+Specs: :meth:`Adapter.config` names a registered adapter (``{"name": "lora_qkv", "init_args": ...}``, what
+adapter files and bundles record); :meth:`Adapter.class_spec` is the ``class_path`` form that jsonargparse and
+LightningCLI read back (Lightning hyperparameters). :meth:`gaft.registry.Registry.build` reads both.
 """
 
 from __future__ import annotations
@@ -19,6 +25,8 @@ from typing import Any
 
 import torch
 from torch import Tensor, nn
+
+from gaft.adapters.registry import ADAPTERS
 
 
 class AdapterLayer(nn.Module):
@@ -42,6 +50,8 @@ class Adapter:
     The arguments a subclass was constructed with are recorded, so :meth:`config` can say how to
     build it again (``ADAPTERS.build(adapter.config())``).
     """
+
+    mergeable: bool = False  # can merge() fold the update into the frozen weights (and remove() unwrap them)?
 
     def __new__(cls, *args: Any, **kwargs: Any) -> Adapter:
         self = super().__new__(cls)
@@ -117,9 +127,6 @@ class Adapter:
     def is_enabled(self) -> bool:
         return self._enabled
 
-    def enable(self) -> None:
-        self._set_enabled(True)
-
     def disable(self) -> None:
         self._set_enabled(False)
 
@@ -179,16 +186,19 @@ class Adapter:
                     )
                 own[name].copy_(value)
 
+    # merging ------------------------------------------------------------------------------
+    def merge(self) -> None:
+        """Fold the update into the frozen weights (outputs unchanged); only where :attr:`mergeable`."""
+        raise NotImplementedError(f"{type(self).__name__} is not mergeable: its layers stay in the model")
+
     # config -------------------------------------------------------------------------------
     def config(self) -> dict[str, Any]:
         """``{"name": ..., "init_args": {...}}``, or ``class_path`` for an unregistered class."""
-        from gaft.registry import ADAPTERS
-
         cls = type(self)
         for name in ADAPTERS.names():
             if ADAPTERS.get(name) is cls:
                 return {"name": name, "init_args": dict(self._init_args)}
-        return {"class_path": f"{cls.__module__}.{cls.__qualname__}", "init_args": dict(self._init_args)}
+        return self.class_spec()
 
     def class_spec(self) -> dict[str, Any]:
         """``{"class_path": ..., "init_args": {...}}``: the config form jsonargparse and LightningCLI read back."""

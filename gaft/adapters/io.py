@@ -30,6 +30,7 @@ from safetensors.torch import load as load_safetensors_bytes
 from safetensors.torch import save as save_safetensors_bytes
 
 from gaft.adapters.base import Adapter
+from gaft.adapters.registry import ADAPTERS
 from gaft.backbone import BackboneConfig, BackboneIdentity
 from gaft.errors import UserError
 from gaft.io import atomic_write
@@ -140,16 +141,10 @@ def _differences(saved: Mapping, wanted: Mapping) -> list[str]:
 
 
 def _adapter_spec(adapter: Adapter | Mapping[str, Any]) -> dict[str, Any]:
-    from gaft.registry import ADAPTERS
-
+    """The one spec form (:meth:`Adapter.config`) of an adapter or of a spec by name or class path."""
     if isinstance(adapter, Adapter):
         return adapter.config()
-    spec = dict(adapter)
-    if "class_path" in spec and "name" not in spec:
-        # a registered class given by path compares equal to its registry name
-        cls = ADAPTERS.build({"class_path": spec["class_path"], "init_args": spec.get("init_args") or {}})
-        return cls.config()
-    return ADAPTERS.build(spec).config()
+    return ADAPTERS.build(dict(adapter)).config()  # a registry name and its class path compare equal
 
 
 def check_adapter_record(record: Mapping[str, Any], backbone: BackboneConfig,
@@ -165,7 +160,8 @@ def check_adapter_record(record: Mapping[str, Any], backbone: BackboneConfig,
     wanted_backbone.pop("weights")
     problems += [f"backbone.{line}" for line in _differences(saved_backbone, wanted_backbone)]
     if adapter is not None:
-        problems += [f"adapter.{line}" for line in _differences(record["adapter"], _adapter_spec(adapter))]
+        saved, wanted = _adapter_spec(record["adapter"]), _adapter_spec(adapter)
+        problems += [f"adapter.{line}" for line in _differences(saved, wanted)]
     if problems:
         trained_on = record["backbone"].get("weights") or "random init"
         raise AdapterMismatchError(
@@ -194,8 +190,6 @@ def load_adapter(
     Returns:
         The injected adapter; ``adapter.backbone`` is the backbone with the trained adapter in place.
     """
-    from gaft.registry import ADAPTERS
-
     path = Path(path)
     record, tensors = _read(path)
     check_adapter_record(record, backbone, adapter, source=f"adapter file {path}", check_weights=check_weights)

@@ -98,6 +98,8 @@ class LoRAAdapter(Adapter):
         paths = find_modules(backbone, self.targets, nn.Linear)
         return {path: LoRALinear(backbone.get_submodule(path), self.r, self.scaling) for path in paths}
 
+    mergeable = True
+
     def merge(self) -> None:
         """Fold α·B A into the frozen weights (for export); outputs are unchanged."""
         for layer in self.layers.values():

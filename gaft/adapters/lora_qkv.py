@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 from gaft.adapters.lora import LoRAAdapter
-from gaft.registry import ADAPTERS
+from gaft.adapters.registry import ADAPTERS
 
 
 @ADAPTERS.register("lora_qkv")

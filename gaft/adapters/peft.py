@@ -69,8 +69,8 @@ def installed_naming() -> str:
 
 def lora_settings(record: dict[str, Any], path: Path) -> tuple[int, float]:
     """(r, scale) of a gaft adapter record; refuses adapters that are not LoRA."""
+    from gaft.adapters import ADAPTERS
     from gaft.adapters.lora import LoRAAdapter, lora_scaling
-    from gaft.registry import ADAPTERS
 
     spec = record["adapter"]
     adapter = ADAPTERS.build(spec)
@@ -190,8 +190,8 @@ def _fuse(slots: dict[int, tuple[torch.Tensor, torch.Tensor]], count: int, out_f
 
 def import_peft(folder: str | Path, out: str | Path, backbone) -> Path:
     """A gaft adapter file (``out``, .safetensors + .json) from a peft LoRA folder, on ``backbone`` (BackboneConfig)."""
+    from gaft.adapters import ADAPTERS
     from gaft.adapters.io import save_adapter
-    from gaft.registry import ADAPTERS
 
     folder = Path(folder)
     config, tensors = _read_peft(folder)

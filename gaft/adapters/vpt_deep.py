@@ -14,7 +14,7 @@ import torch
 from torch import Tensor, nn
 
 from gaft.adapters.base import Adapter, AdapterLayer
-from gaft.registry import ADAPTERS
+from gaft.adapters.registry import ADAPTERS
 
 
 class DeepPrompts(AdapterLayer):

@@ -46,8 +46,8 @@ def adapter_table(backbone: str = "dinov2_vits14", img_size: int = 224) -> list[
         backbone: backbone preset.
         img_size: working image size in pixels.
     """
+    from gaft.adapters import ADAPTERS
     from gaft.backbone import build_backbone
-    from gaft.registry import ADAPTERS
 
     rows = []
     for name in ADAPTERS.names():

@@ -33,7 +33,7 @@ from gaft.data.image_header import ImageHeaderError, image_header
 from gaft.data.manifest import ManifestFileError, read_manifest
 from gaft.data.root import OUTSIDE_ROOT_HINT, RootGuard
 from gaft.errors import UserError
-from gaft.io import atomic_write, file_sha256, numpy_file_problem
+from gaft.io import file_sha256, numpy_file_problem
 
 log = logging.getLogger(__name__)
 
@@ -151,12 +151,6 @@ def load_camera(path: str | os.PathLike) -> CameraFile:
         warnings.append(f"{where}: principal point (cx, cy) = ({cx:g}, {cy:g}) lies outside the {int(width)}x"
                         f"{int(height)} image (intrinsics of another resolution?)")
     return CameraFile(camera, DepthEncoding(depth_scale, depth_max), where, tuple(warnings))
-
-
-def write_camera(path: str | os.PathLike, camera: Camera, depth: DepthEncoding = DepthEncoding()) -> None:
-    """Write a camera file in the format :func:`load_camera` reads (atomically)."""
-    data = {**camera.as_json(), "depth_scale": depth.scale, "depth_max": depth.max}
-    atomic_write(path, json.dumps(data, indent=2) + "\n")
 
 
 # files ----------------------------------------------------------------------------------------

@@ -27,7 +27,6 @@ import torch
 from torch import nn
 
 from gaft.heads.focal import focal_loss
-from gaft.registry import HEADS
 
 ArrayLike = np.ndarray | torch.Tensor | Sequence
 
@@ -295,7 +294,6 @@ def fit_probes_sequential(
 # deployable module --------------------------------------------------------------------------------
 
 
-@HEADS.register("affine_probe")
 class AffineProbe(nn.Module):
     """The probe as a module for deployment: standardise with stored statistics, then affine D → 1.
 

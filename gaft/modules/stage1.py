@@ -291,7 +291,7 @@ def _adapter(value: Adapter | Mapping[str, Any]) -> Adapter:
     if isinstance(value, Adapter):
         return value
     if isinstance(value, Mapping):
-        from gaft.registry import ADAPTERS
+        from gaft.adapters import ADAPTERS
 
         return ADAPTERS.build(value)
     raise TypeError(f"adapter must be a gaft.adapters.base.Adapter (class_path + init_args), got "

@@ -64,7 +64,7 @@ class SupervisedAdaptation(pl.LightningModule):
         if isinstance(backbone, Mapping):
             backbone = BackboneConfig(**backbone)
         if isinstance(adapter, Mapping):
-            from gaft.registry import ADAPTERS
+            from gaft.adapters import ADAPTERS
 
             adapter = ADAPTERS.build(adapter)
         if not isinstance(adapter, Adapter):

@@ -159,7 +159,7 @@ class SupervisedBaseline:
         return {"devices": 1, **args}
 
     def _count_adapter_parameters(self) -> int:
-        from gaft.registry import ADAPTERS
+        from gaft.adapters import ADAPTERS
 
         shapes = replace(self.backbone, weights=None).build(device="meta")  # no values, no weights file read
         return int(ADAPTERS.build(self.adapter_spec).inject(shapes).num_parameters())
@@ -191,7 +191,7 @@ class SupervisedBaseline:
     # one pair -------------------------------------------------------------------------------------
     def train_pair(self, split: Split, settings: dict[str, Any]) -> Path:
         """Train (or reuse) the adapter of one split; returns its ``adapter.safetensors``."""
-        from gaft.registry import ADAPTERS
+        from gaft.adapters import ADAPTERS
 
         folder = self.pair_dir(split.repetition, split.direction)
         path = folder / "adapter.safetensors"

@@ -18,7 +18,7 @@ import numpy as np
 from gaft.camera import Camera
 from gaft.priors.geometry import Plane, min_positive_depth, plane_from_pose, proximity_map, signed_height
 from gaft.priors.ransac import NO_VALID_DEPTH, RansacConfig, fit_ground_plane
-from gaft.registry import PRIORS
+from gaft.priors.registry import PRIORS
 
 
 @dataclass

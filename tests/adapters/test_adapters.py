@@ -6,9 +6,8 @@ import warnings
 import pytest
 import torch
 
-from gaft.adapters import AdaptFormer, LoRALinear, LoRAQKV, VPTDeep
+from gaft.adapters import ADAPTERS, AdaptFormer, LoRALinear, LoRAQKV, VPTDeep
 from gaft.backbone import RandomInitWarning, attention_rollout, build_backbone
-from gaft.registry import ADAPTERS
 
 BUILTINS = ["adaptformer", "lora_qkv", "lora_qkv_mlp", "vpt_deep"]
 
@@ -219,3 +218,14 @@ def test_adapters_move_with_the_backbone():
     assert all(p.dtype == torch.float64 for p in adapter.parameters())
     out = backbone(torch.randn(1, 3, 28, 28, dtype=torch.float64))
     assert out.cls.dtype == torch.float64
+
+
+@pytest.mark.parametrize(("name", "mergeable"), [("lora_qkv", True), ("lora_qkv_mlp", True), ("vpt_deep", False),
+                                                 ("adaptformer", False)])
+def test_merging_is_part_of_the_adapter_contract(name, mergeable):
+    """Export asks ``mergeable`` instead of the class: LoRA folds into the weights, prompts and bottlenecks cannot."""
+    adapter = ADAPTERS.build(name)
+    assert adapter.mergeable is mergeable
+    if not mergeable:
+        with pytest.raises(NotImplementedError, match="not mergeable"):
+            adapter.merge()

@@ -9,9 +9,10 @@ import pytest
 import torch
 import yaml
 
+from gaft.adapters import ADAPTERS
 from gaft.backbone import RandomInitWarning, build_backbone
 from gaft.commands import adapters as adapters_command
-from gaft.registry import ADAPTERS, RegistryError
+from gaft.registry import RegistryError
 
 PLUGIN = """
 from gaft.adapters.lora import LoRAAdapter

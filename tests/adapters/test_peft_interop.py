@@ -15,10 +15,10 @@ import torch
 transformers = pytest.importorskip("transformers")
 peft = pytest.importorskip("peft")
 
+from gaft.adapters import ADAPTERS  # noqa: E402
 from gaft.adapters.io import load_adapter, save_adapter  # noqa: E402
 from gaft.adapters.peft import PeftInteropError, export_peft, import_peft  # noqa: E402
 from gaft.backbone import BackboneConfig  # noqa: E402
-from gaft.registry import ADAPTERS  # noqa: E402
 
 SIZE = 28  # 2 x 2 patches of 14 px
 TOL = 1e-4  # different operation orders on both sides (see the module docstring)

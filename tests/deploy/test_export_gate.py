@@ -13,6 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from gaft.adapters import ADAPTERS
 from gaft.adapters.io import backbone_record, save_adapter
 from gaft.backbone import BackboneConfig
 from gaft.cli import main
@@ -22,7 +23,6 @@ from gaft.evaluation.deploy_probe import DeployableProbe, load_probe, save_probe
 from gaft.pipelines.export import ExportError, build_network, export_detector
 from gaft.pipelines.export_gate import CheckSet, GateBudget, network_logits
 from gaft.pipelines.onnx_export import export_graph, graph_ops
-from gaft.registry import ADAPTERS
 
 SIZE = 28
 SHAPE = (32, 40)  # the camera's frames: every graph is exported for this size

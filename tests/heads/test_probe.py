@@ -14,7 +14,6 @@ from gaft.heads import (
     focal_loss_grad,
     pool_features,
 )
-from gaft.registry import HEADS
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -106,10 +105,9 @@ def test_fit_probes_rejects_bad_masks():
         fit_probes(X, y, mask[:, :10])
 
 
-def test_affine_probe_is_registered_and_matches_the_fitted_probe():
+def test_affine_probe_matches_the_fitted_probe():
     X, y, _ = _problem(2)
-    head = HEADS.build("affine_probe", dim=X.shape[1], config={"steps": 20})
-    assert isinstance(head, AffineProbe)
+    head = AffineProbe(dim=X.shape[1], config={"steps": 20})
     assert torch.equal(head(torch.zeros(3, X.shape[1])), torch.zeros(3))  # zero init
     probe = fit_probe(X, y, ProbeConfig(steps=20))
     head.fit(X, y)

@@ -9,7 +9,7 @@ import yaml
 
 from gaft.adapters.lora import LoRALinear
 from gaft.cli import lightning_cli
-from gaft.registry import PRIORS
+from gaft.priors import PRIORS
 
 REPO = Path(__file__).resolve().parents[2]
 BASE = REPO / "configs" / "gaft" / "qkv.yaml"

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from test_hazard_datamodule import make_hazard_set
+from hazard_fixtures import make_hazard_set
 
 from gaft.backbone import BackboneConfig, VisionTransformer
 from gaft.cli import lightning_cli, main
@@ -128,7 +128,7 @@ def test_second_run_reads_the_cache_without_a_backbone_forward(first_run, hazard
 
 def _adapter_file(path: Path, backbone: BackboneConfig) -> tuple[Path, int]:
     io = pytest.importorskip("gaft.adapters.io", reason="Stage 1's adapter files (gaft.adapters.io) are not there")
-    from gaft.registry import ADAPTERS
+    from gaft.adapters import ADAPTERS
 
     adapter = ADAPTERS.build({"name": "lora_qkv", "init_args": {"r": 4}}).inject(backbone.build())
     with torch.no_grad(), torch.random.fork_rng():

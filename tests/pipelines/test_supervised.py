@@ -193,7 +193,7 @@ def test_every_baseline_runs_end_to_end_in_the_schema_of_gaft(config, shortcut_r
     baseline = instantiate(_args(config, shortcut_root, out))
     assert summary["method"] == config.removesuffix(".yaml") and summary["run"] == 2
     shapes = BackboneConfig(name="tiny", img_size=SIZE).build()
-    from gaft.registry import ADAPTERS
+    from gaft.adapters import ADAPTERS
 
     assert summary["adapter_params"] == ADAPTERS.build(baseline.adapter_spec).inject(shapes).num_parameters() > 0
     for key in ("f2", "recall", "precision", "inner_cv_f2", "outer_train_f2", "predicted_positive_rate"):

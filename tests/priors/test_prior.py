@@ -8,9 +8,8 @@ from rgbd_fixtures import NATIVE, VGA, Box, Scene, render
 
 from gaft.data.frame_prior import compute_prior
 from gaft.data.preprocess import preprocess
-from gaft.priors import build_prior, plane_from_pose
+from gaft.priors import PRIORS, build_prior, plane_from_pose
 from gaft.priors.geometry import min_positive_depth
-from gaft.registry import PRIORS
 
 EPS, E_MAX, LAM, D_MAX = 0.05, 0.5, 0.3, 5.0
 SCENE = Scene(camera_height=0.4, pitch_deg=25.0,

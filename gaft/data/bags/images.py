@@ -281,8 +281,3 @@ def encode_depth(mm: np.ndarray) -> bytes:
     if not ok:
         raise EncodingError(f"OpenCV could not encode a {mm.shape} depth map as PNG")
     return buffer.tobytes()
-
-
-def decoded_size(image: np.ndarray) -> tuple[int, int]:
-    """(width, height) of an image array."""
-    return int(image.shape[1]), int(image.shape[0])
