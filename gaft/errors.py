@@ -45,13 +45,16 @@ def config_error(error: BaseException, config: dict | None = None) -> ConfigErro
     unknown option) is read from that text: the innermost reason and the ``Parser key`` path above it. A
     constructor's refusal (``lr must be > 0``) is the innermost exception of the chain; its key is the config
     node (``class_path``) of the object whose ``__init__`` raised it, narrowed to the argument the reason
-    names, found in ``config`` (the parsed config as a dict). A :class:`UserError` in the chain is left to
-    :func:`user_error_in`: its message already names its file or key.
+    names, found in ``config`` (the parsed config as a dict); any other exception of a constructor (an
+    ``ImportError``, an ``AttributeError``) is a bug and keeps its traceback. A :class:`UserError` in the
+    chain is left to :func:`user_error_in`: its message already names its file or key.
     """
     chain = _chain(error)
     if not any(_from_parser(e) for e in chain) or any(isinstance(e, UserError | OSError) for e in chain):
         return None
     inner = next((e for e in reversed(chain) if not _from_parser(e)), None)
+    if inner is not None and not isinstance(inner, ValueError):
+        return None  # an ImportError, AttributeError, ... inside a constructor is a bug: its traceback stays
     if inner is not None:
         reason = str(inner).strip().splitlines()[0] if str(inner).strip() else type(inner).__name__
         key = _owner_key(inner, reason, config or {})

@@ -110,8 +110,8 @@ BATCH = """
 import contextlib, io, json, sys
 from gaft.cli import main
 for argv in json.loads(sys.argv[1]):
-    err = io.StringIO()
-    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+    err, out = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):
         try:
             rc = main(argv)
         except SystemExit as exc:
@@ -119,7 +119,7 @@ for argv in json.loads(sys.argv[1]):
         except BaseException as exc:  # noqa: BLE001 - reported as a traceback
             rc = 99
             print(f"Traceback (uncaught): {type(exc).__name__}: {exc}", file=err)
-    print(json.dumps({"rc": rc, "stderr": err.getvalue()}))
+    print(json.dumps({"rc": rc, "stderr": err.getvalue(), "stdout": out.getvalue()}))
 """
 
 MINI_FIT = """
@@ -153,11 +153,11 @@ def run_batch(cases: dict[str, list[str]], cwd: Path) -> dict[str, dict]:
     return {name: json.loads(line) for name, line in zip(cases, lines, strict=True)}
 
 
-def located_line(result: dict, command: str, *where: str) -> str:
+def located_line(result: dict, command: str, *where: str, rc: int = 2) -> str:
     """The one ``gaft COMMAND:`` line of a refused case, after checking the exit status and the absence of a
     traceback; every string of ``where`` must be on that line."""
     err = result["stderr"]
-    assert result["rc"] == 2, err
+    assert result["rc"] == rc, err
     assert "Traceback" not in err and 'File "' not in err and "Given value" not in err, err
     lines = [line for line in err.splitlines() if line.startswith(f"gaft {command}")]
     assert len(lines) == 1, err
@@ -185,6 +185,50 @@ FIT_VALUES = {  # --key value → what the one line must name
 }
 
 
+def _broken_sets(where: Path) -> None:
+    """Hazard sets with one bad line each (Latin-1 text, a 100000×100000 PNG header, a 1×1 image), a
+    traversal set with 8-bit depth maps and one of 1×1 frames."""
+    import cv2
+    from rgbd_fixtures import write_set
+
+    from gaft.camera import Camera
+
+    sys.path.insert(0, str(REPO / "tests" / "data"))
+    from test_manifest_reader import LATIN1, png_header_only
+
+    lines = {"latin1": LATIN1 + b",0,\n", "bomb": b"bomb.png,0,\n", "tiny": b"tiny.png,0,\n"}
+    for name, line in lines.items():
+        root = where / f"hz_{name}"
+        root.mkdir()
+        for image in ("a.png", "b.png", "c.png"):
+            cv2.imwrite(str(root / image), np.zeros((16, 16, 3), np.uint8))
+        (root / "bomb.png").write_bytes(png_header_only(100_000, 100_000))
+        cv2.imwrite(str(root / "tiny.png"), np.zeros((1, 1, 3), np.uint8))
+        (root / "manifest.csv").write_bytes(b"path,label,scenario\na.png,1,log\nb.png,1,rock\nc.png,0,\n" + line)
+    small = Camera(fx=50.0, fy=50.0, cx=15.5, cy=11.5, width=32, height=24)
+    depth8 = write_set(where / "depth8", [np.ones((24, 32), np.float32)] * 4, small)
+    for path in sorted((depth8 / "depth").glob("*.png")):
+        cv2.imwrite(str(path), np.full((24, 32), 9, np.uint8))  # an 8-bit visualisation, not depth
+    write_set(where / "one", [np.ones((1, 1), np.float32)] * 3, Camera(fx=1.0, fy=1.0, cx=0.0, cy=0.0, width=1,
+                                                                            height=1))
+
+
+def _runs_and_features(where: Path) -> None:
+    """Two finished run directories, an unfinished one (its results.csv gone) and a feature file of int64."""
+    import shutil
+
+    from report_fixtures import write_run
+
+    write_run(where / "runs", "frozen_rollout", None, base=0.06)
+    write_run(where / "runs", "sup_lora_qkv", 0, base=0.01, adapter_params=589_824)
+    shutil.copytree(where / "runs" / "frozen_rollout" / "frozen", where / "unfinished")
+    (where / "unfinished" / "results.csv").unlink()
+    table = synthetic_feature_table({"log": 5, "protrusion": 5}, normals=30, variants=1, dim=4, seed=0)
+    save_features(where / "float.npz", table)
+    arrays = dict(np.load(where / "float.npz", allow_pickle=False))
+    np.savez(where / "int.npz", **{**arrays, "features": arrays["features"].round().astype(np.int64)})
+
+
 def _adapter_without_json(path: Path) -> None:
     from gaft.adapters import LoRAQKV
     from gaft.adapters.io import json_path, save_adapter
@@ -205,6 +249,8 @@ def batch(tmp_path_factory):
     (where / "x.adapter.safetensors").write_bytes(b"\x50" + bytes(7) + b'{"__metadata__": {}}' + bytes(60))
     (where / "truncated.ckpt").write_bytes(b"PK\x03\x04\x14\x00" + bytes(200))
     _adapter_without_json(where / "ad.safetensors")
+    _broken_sets(where)
+    _runs_and_features(where)
     fit = ["fit", "--config", "fit.yaml"]
     cases = {name: [*fit, *argv] for name, (argv, *_) in FIT_VALUES.items()}
     cases["fit: adapter file as --ckpt_path"] = [*fit, "--ckpt_path", "x.adapter.safetensors"]
@@ -213,6 +259,19 @@ def batch(tmp_path_factory):
     cases["test: adapter without its JSON"] = ["test", "--config", str(REPO / "configs/probe/gaft.yaml"),
                                                "--data.root", "/nonexistent", "--model.backbone.name", "tiny",
                                                "--model.adapter", "ad.safetensors", "--model.method", "x"]
+    frozen = ["test", "--config", str(REPO / "configs/probe/demo_frozen.yaml"), *TINY]
+    for name in ("latin1", "bomb", "tiny"):
+        cases[f"test: hazard set with a {name} line"] = [*frozen, "--data.root", f"hz_{name}"]
+    cases["data check: non-UTF-8 manifest"] = ["data", "check", "hz_latin1"]
+    cases["data check: 8-bit depth"] = ["data", "check", "depth8"]
+    cases["prior: 1×1 images"] = ["prior", "--data", "one", "--out", "prior_one"]
+    cases["fit: 8-bit depth"] = [*fit, "--data.root", "depth8", "--data.batch_size", "1", "--data.size", "28",
+                                 "--data.crop", "32", "--trainer.max_epochs", "1"]
+    cases["report: unknown reference"] = ["report", "runs", "--out", "r1", "--reference", "ghost_method",
+                                          "--draws", "10"]
+    cases["report: unfinished run folder"] = ["report", "runs/frozen_rollout/frozen", "unfinished", "--out", "r2",
+                                              "--draws", "10"]
+    cases["loso: int64 features"] = ["loso", "--features", "int.npz", "--out", "lo"]
     cases["study: a list"] = ["study", "--config", "list.yaml"]
     cases["loso: a list"] = ["loso", "--config", "list.yaml"]
     return run_batch(cases, where)
@@ -239,3 +298,26 @@ def test_a_tool_command_refusal_is_one_line(batch):
 
 def test_an_adapter_without_its_json_record_is_refused(batch):
     located_line(batch["test: adapter without its JSON"], "test", "ad.json", "--allow_adapter_without_json")
+
+
+def test_a_bad_manifest_line_or_image_is_one_located_line(batch):
+    located_line(batch["test: hazard set with a latin1 line"], "test", "manifest.csv:5", "not UTF-8")
+    located_line(batch["test: hazard set with a bomb line"], "test", "manifest.csv:5", "'bomb.png'", "100000")
+    located_line(batch["test: hazard set with a tiny line"], "test", "manifest.csv:5", "'tiny.png'", "1×1")
+    # gaft data check exits 1 for a set it cannot use (a refused option is 2)
+    located_line(batch["data check: non-UTF-8 manifest"], "data", "manifest.csv:5", "not UTF-8", rc=1)
+
+
+def test_summaries_by_reason_name_the_first_file_and_what_is_wrong(batch):
+    check = batch["data check: 8-bit depth"]
+    assert check["rc"] != 0 and "Traceback" not in check["stderr"], check
+    assert "bad_depth_format: 4 (first: depth file" in check["stdout"] and "frame_0000.png is an 8-bit image" in \
+        check["stdout"] and "line 3" in check["stdout"], check["stdout"]
+    located_line(batch["prior: 1×1 images"], "prior", "too_small: 3", "frame_0000.png is 1×1 pixels")
+    located_line(batch["fit: 8-bit depth"], "fit", "bad_depth_format", "is an 8-bit image", "manifest.csv, line")
+
+
+def test_a_report_names_what_it_cannot_use_and_loso_refuses_integer_features(batch):
+    located_line(batch["report: unknown reference"], "report", "'ghost_method'", "frozen_rollout, sup_lora_qkv")
+    located_line(batch["report: unfinished run folder"], "report", "unfinished", "results.csv missing")
+    located_line(batch["loso: int64 features"], "loso", "int.npz", "int64")

@@ -22,11 +22,13 @@ from pathlib import Path
 
 import numpy as np
 
+from gaft.data.failures import FailureTally
 from gaft.data.frame_prior import READER_FAILURES, UNEXPECTED, compute_prior, prior_hints
 from gaft.data.rgbd import MANIFEST, FrameError, TraversalSet
 from gaft.priors.variants import GeometricPrior
 
 DEPTH_PERCENTILES = (1, 50, 99)
+FUTURE_SLACK_S = 86_400.0  # a timestamp more than a day ahead of the checking machine's clock is in the future
 
 
 @dataclass
@@ -93,7 +95,7 @@ def check_traversal(root: str | os.PathLike, sample: int = 32, prior: GeometricP
         c, d = file.camera, file.depth
         check.lines.append(f"camera {name}: {c.width}x{c.height}, fx {c.fx:g}, fy {c.fy:g}, cx {c.cx:g}, cy {c.cy:g}, "
                            f"depth_scale {d.scale:g} m per unit, depth_max {d.max if d.max is not None else 'none'}")
-    check.warnings += dataset.warnings
+    check.warnings += dataset.warnings + timestamp_warnings(dataset)
 
     missing: dict[str, list[str]] = {"rgb": [], "depth": []}
     for i in range(n):
@@ -107,16 +109,16 @@ def check_traversal(root: str | os.PathLike, sample: int = 32, prior: GeometricP
 
     picks = sorted({int(round(x)) for x in np.linspace(0, n - 1, min(sample, n))}) if sample > 0 else []
     shares, medians, depths = [], [], []
-    failures: Counter = Counter()
+    tally = FailureTally()  # by reason, with the first frame's message and the next places
     valid_priors = 0
     for i in picks:
         try:
             frame = dataset.frame(i)
         except FrameError as exc:
-            failures[exc.reason] += 1
+            tally.add(exc.reason, str(exc), _line(dataset, i))
             continue
-        except Exception:  # counted like gaft prior counts it
-            failures[UNEXPECTED] += 1
+        except Exception as exc:  # counted like gaft prior counts it
+            tally.add(UNEXPECTED, f"{dataset.location(i)}: {type(exc).__name__}: {exc}", _line(dataset, i))
             continue
         valid = frame.depth > 0  # [H, W]
         shares.append(float(valid.mean()))
@@ -127,10 +129,12 @@ def check_traversal(root: str | os.PathLike, sample: int = 32, prior: GeometricP
         _, result = compute_prior(prior, frame.rgb, frame.depth, frame.camera, dataset.frame_ids[i], size=size,
                                   crop=crop)
         if result.failure:
-            failures[result.failure] += 1
+            where = f"{dataset.location(i)} (frame {dataset.frame_ids[i]})"
+            tally.add(result.failure, f"{where}: {result.detail}" if result.detail else where, _line(dataset, i))
         else:
             valid_priors += 1
-    read = len(picks) - sum(failures[r] for r in READER_FAILURES)
+    failures = tally.as_dict()
+    read = len(picks) - sum(failures.get(r, 0) for r in READER_FAILURES)
     median_depth = float(np.median(medians)) if medians else None
     check.stats.update(sampled=len(picks), readable=read, valid_priors=valid_priors, failures=dict(failures),
                        valid_depth_share=float(np.mean(shares)) if shares else None, median_depth_m=median_depth)
@@ -145,14 +149,49 @@ def check_traversal(root: str | os.PathLike, sample: int = 32, prior: GeometricP
         check.stats["depth_percentiles_m"] = [float(low), float(mid), float(high)]
         check.lines.append(f"valid depth range: {low:.3g} m (1st percentile), {mid:.3g} m (median), {high:.3g} m "
                            "(99th percentile)")
-    if failures:
-        check.lines.append("failures by reason: " + ", ".join(f"{k}: {v}" for k, v in sorted(failures.items())))
-    check.warnings += prior_hints(dict(failures), len(picks), median_depth)
+    if tally:
+        check.lines.append("failures by reason: " + tally.text())
+    check.warnings += prior_hints(failures, len(picks), median_depth)
     if picks and not read:
         check.problems.append(f"none of the {len(picks)} sampled frames could be read")
     elif picks and not valid_priors:
         check.problems.append(f"no sampled frame has a valid prior ({prior.name}): 'gaft prior' would produce nothing")
     return check
+
+
+def timestamp_warnings(dataset: TraversalSet, now: float | None = None) -> list[str]:
+    """What is suspicious in a manifest's ``timestamp`` column (docs/method.md §14 D2.3): times in the future
+    (beyond a day of clock slack: the recorder's clock, or milliseconds read as seconds) and times that go
+    backwards within a sequence (frames listed out of order). A value that is not a number is refused by the
+    reader itself, naming its line."""
+    import time
+
+    stamps = dataset.timestamps
+    if all(t is None for t in stamps):
+        return []
+    now = time.time() if now is None else now
+    warnings = []
+    future = [i for i, t in enumerate(stamps) if t is not None and t > now + FUTURE_SLACK_S]
+    if future:
+        warnings.append(f"{len(future)} timestamp(s) lie in the future, e.g. {dataset.location(future[0])}: "
+                        f"{stamps[future[0]]:.3f} s (now {now:.0f} s since the epoch): the recorder's clock, or "
+                        "milliseconds stored as seconds?")
+    last: dict[str, int] = {}  # sequence → index of its previous frame with a timestamp
+    backwards = []
+    for i, (sequence, t) in enumerate(zip(dataset.sequences, stamps, strict=True)):
+        if t is None:
+            continue
+        previous = last.get(sequence)
+        if previous is not None and t < stamps[previous]:
+            backwards.append((i, previous))
+        last[sequence] = i
+    if backwards:
+        i, previous = backwards[0]
+        warnings.append(f"timestamps go backwards {len(backwards)} time(s) within a sequence, first at "
+                        f"{dataset.location(i)}: {stamps[i]:.3f} s after {stamps[previous]:.3f} s "
+                        f"({_line(dataset, previous)}): frames out of order, or sequences mixed without a "
+                        "'sequence' column")
+    return warnings
 
 
 def check_hazard(root: str | os.PathLike, allow_outside_root: bool = False) -> DataCheck:
@@ -178,3 +217,8 @@ def check_hazard(root: str | os.PathLike, allow_outside_root: bool = False) -> D
     check.stats.update(frames=len(manifest), scenarios=dict(per_scenario), normals=int((labels == 0).sum()),
                        sizes={f"{w}x{h}x{c}": k for (w, h, c), k in shapes.items()})
     return check
+
+
+def _line(dataset: TraversalSet, i: int) -> str:
+    """``line N`` of frame ``i`` (its manifest is named by the first message of the same reason)."""
+    return dataset.location(i).removeprefix(f"{dataset.manifest_path}, ")

@@ -3,7 +3,10 @@
 Each item is one frame after the shared preprocessing (docs/method.md §3) with its prior (docs/method.md §4)::
 
     {"image": [3, S, S] float32 normalised RGB, "prior": [S, S] M*, "valid": [S, S] W_valid,
-     "ok": bool, "has_image": bool, "frame_id": str, "reason": str}
+     "ok": bool, "has_image": bool, "frame_id": str, "reason": str, "detail": str}
+
+``detail`` is why a frame was left out in words (its file, its manifest line, what was expected), "" when
+it was not: a fit that leaves every frame out names the first one of each reason.
 
 The prior is computed in the loader workers (``prior_cache: null``) or read from the output folder of
 ``gaft prior`` (``prior_cache: DIR``); a folder whose ``prior.json`` records other prior parameters
@@ -43,17 +46,15 @@ from gaft.priors.cache import (
     PRIOR_JSON,
     PriorLock,
     PriorLockedError,
+    PriorRecordError,
     cache_record,
-    old_format_message,
-    parameters,
     prior_file,
     read_frame_entry,
     read_index,
     read_prior,
-    read_record,
+    record_mismatch,
 )
 from gaft.priors.variants import GeometricPrior, limit_blas_threads
-from gaft.records import differences
 
 log = logging.getLogger(__name__)
 
@@ -136,10 +137,10 @@ class TraversalDataset(Dataset):
     def frame_id(self, item: int) -> str:
         return self.traversal.frame_ids[self.indices[item]]
 
-    def _empty(self, frame_id: str, reason: str) -> dict[str, Any]:
+    def _empty(self, frame_id: str, reason: str, detail: str) -> dict[str, Any]:
         s = self.size
         return {"image": torch.zeros(3, s, s), "prior": torch.zeros(s, s), "valid": torch.zeros(s, s),
-                "ok": False, "has_image": False, "frame_id": frame_id, "reason": reason}
+                "ok": False, "has_image": False, "frame_id": frame_id, "reason": reason, "detail": detail}
 
     def __getitem__(self, item: int) -> dict[str, Any]:
         index = self.indices[item]
@@ -152,14 +153,16 @@ class TraversalDataset(Dataset):
                 frame = self.traversal.frame(index)
                 pre = preprocess(frame.rgb, None, None, size=self.size, crop=self.crop)
                 if not prior_file(self.prior_cache, frame_id).is_file():
-                    return self._empty(frame_id, NOT_IN_CACHE)
+                    return self._empty(frame_id, NOT_IN_CACHE, f"{self.traversal.location(index)}: frame "
+                                                               f"{frame_id} has no prior in {self.prior_cache}")
                 prior, valid = read_prior(self.prior_cache, frame_id, self.size)
                 reason = "" if valid.any() else PRIOR_FAILED
         except FrameError as exc:
-            return self._empty(frame_id, exc.reason)
+            return self._empty(frame_id, exc.reason, str(exc))
         except Exception as exc:  # a frame no reader anticipated is counted, not fatal (docs/method.md §4)
-            warnings.warn(f"{self.traversal.location(index)}: {type(exc).__name__}: {exc}", stacklevel=1)
-            return self._empty(frame_id, UNEXPECTED)
+            message = f"{self.traversal.location(index)}: {type(exc).__name__}: {exc}"
+            warnings.warn(message, stacklevel=1)
+            return self._empty(frame_id, UNEXPECTED, message)
         ok = not reason
         return {
             "image": torch.from_numpy(normalize_rgb(pre.rgb)),
@@ -170,6 +173,7 @@ class TraversalDataset(Dataset):
             "has_image": True,
             "frame_id": frame_id,
             "reason": reason,
+            "detail": f"{self.traversal.location(index)} (frame {frame_id}): {reason}" if reason else "",
         }
 
 
@@ -243,22 +247,17 @@ class ForEntDataModule(pl.LightningDataModule):
                                f"{cache / 'prior.lock'}); train once it has finished") from None
 
     def _check_cache(self, cache: Path, traversal: TraversalSet) -> None:
-        try:
-            saved = read_record(cache)
-        except ValueError as exc:
+        try:  # the folder's parameters: one check, shared with gaft prior (gaft.priors.cache.record_mismatch)
+            saved, why = record_mismatch(cache, cache_record(self.prior.params(), self.size, self.crop),
+                                         "in the cache", "in the config")
+        except PriorRecordError as exc:
             raise DatasetError(f"prior_cache: {exc}") from exc
         if saved is None:
             raise DatasetError(f"prior_cache {cache} has no prior.json: not an output folder of 'gaft prior'")
-        stale_format = old_format_message(cache / PRIOR_JSON, saved)
-        if stale_format:
-            raise DatasetError(f"prior_cache: {stale_format}")
-        wanted = cache_record(self.prior.params(), self.size, self.crop)
-        if parameters(saved) != wanted:
-            details = "; ".join(differences(parameters(saved), wanted,
-                                            "{key}: {recorded} in the cache, {requested} in the config"))
-            raise DatasetError(f"prior_cache {cache / 'prior.json'} was made with other parameters ({details}); "
-                               "refusing to train on a stale prior. Point prior_cache at a matching folder, rerun "
-                               "'gaft prior' with these parameters, or set prior_cache: null to compute it on the fly.")
+        if why:
+            raise DatasetError(f"prior_cache {why}; refusing to train on a stale prior. Point prior_cache at a "
+                               "matching folder, rerun 'gaft prior' with these parameters, or set prior_cache: null "
+                               "to compute it on the fly.")
         self._check_data(cache, saved.get("data") or {}, traversal)
 
     def _check_data(self, cache: Path, recorded: dict, traversal: TraversalSet) -> None:

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from gaft.camera import Camera
+from gaft.data.failures import FailureTally
 from gaft.data.preprocess import Preprocessed, preprocess
 from gaft.data.rgbd import DatasetError, FrameError, TraversalSet
 from gaft.errors import UserError
@@ -25,18 +26,16 @@ from gaft.priors.cache import (
     SUMMARY_JSON,
     PriorLock,
     PriorLockedError,
+    PriorRecordError,
     cache_record,
-    old_format_message,
-    parameters,
     prior_file,
     read_frame_entry,
     read_index,
-    read_record,
+    record_mismatch,
     write_index,
     write_prior,
 )
 from gaft.priors.variants import GeometricPrior, PriorResult, limit_blas_threads
-from gaft.records import differing_keys
 
 PREVIEW_DIR = "previews"
 UNEXPECTED = "unexpected_error"  # reason of a frame that failed in a way no reader anticipated
@@ -75,7 +74,7 @@ def compute_frame_prior(dataset: TraversalSet, index: int, prior: GeometricPrior
 
 RANSAC_FAILURES = ("degenerate_seed_points", "low_inlier_fraction", "implausible_plane")
 READER_FAILURES = ("missing_file", "unreadable_file", "bad_depth_format", "size_mismatch", "bad_rgb_format",
-                   UNEXPECTED)
+                   "too_small", UNEXPECTED)
 MILLIMETRE_DEPTH = 50.0  # metres: a median valid depth beyond this is almost surely millimetres read as metres
 INDEX_EVERY_S = 10.0  # how often a running job rewrites inputs.json (the npz files hold the same fingerprints)
 
@@ -195,19 +194,17 @@ def compute_priors(data: str | os.PathLike, out: str | os.PathLike, prior: Geome
 def _compute_locked(dataset: TraversalSet, out: Path, prior: GeometricPrior, size: int, crop: int, workers: int,
                     preview: int, overwrite: bool, progress: bool) -> dict:
     record = cache_record(prior.params(), size, crop)
-    try:
-        old = read_record(out)
-    except ValueError as exc:
+    try:  # the folder's parameters: one check, shared with the Stage 1 loader (gaft.priors.cache.record_mismatch)
+        old, why = record_mismatch(out, record, "in the folder", "requested")
+    except PriorRecordError as exc:
         raise PriorCacheError(str(exc)) from exc
     fresh = False
     if old is not None:
-        stale_format = old_format_message(out / PRIOR_JSON, old)
-        keys = [] if stale_format else differing_keys(parameters(old), record)
-        if (stale_format or keys) and not overwrite:
-            raise PriorCacheError(stale_format or (
-                f"{out / PRIOR_JSON} was made with other parameters (differing: {', '.join(keys)}); refusing to mix "
-                "priors in one folder. Use another --out, or --overwrite to recompute every frame."))
-        if stale_format or keys:
+        if why and not overwrite:
+            raise PriorCacheError(why if "other parameters" not in why else
+                                  f"{why}; refusing to mix priors in one folder. Use another --out, or --overwrite "
+                                  "to recompute every frame.")
+        if why:
             # Old frames must go before the new record is written, so the folder never claims them.
             for path in out.glob("*.npz"):
                 path.unlink()
@@ -273,10 +270,11 @@ def _compute_locked(dataset: TraversalSet, out: Path, prior: GeometricPrior, siz
             failures[r["reason"]] = failures.get(r["reason"], 0) + 1
     errors = sorted((r for r in results if r["status"] == "error"), key=lambda r: r["index"])
     # every frame of the set as the folder now holds it: its npz (kept or written), else why it has none
-    reasons: dict[str, int] = {}
+    tally = FailureTally()  # by reason, with the first frame's message (its file, what was expected)
     medians = []
     error_reason = {r["frame"]: r["reason"] for r in errors}
-    for frame_id in dataset.frame_ids:
+    messages = {r["frame"]: r["message"] for r in results if r.get("message")}
+    for index, frame_id in enumerate(dataset.frame_ids):
         entry = entries.get(frame_id) if prior_file(out, frame_id).is_file() else None
         if entry is None:
             reason = error_reason.get(frame_id, NOT_COMPUTED)
@@ -285,8 +283,11 @@ def _compute_locked(dataset: TraversalSet, out: Path, prior: GeometricPrior, siz
             if entry.get("median_depth") is not None:
                 medians.append(entry["median_depth"])
         if reason:
-            reasons[reason] = reasons.get(reason, 0) + 1
-    reasons = dict(sorted(reasons.items()))
+            where = f"{dataset.location(index)} (frame {frame_id})"
+            message = messages.get(frame_id, "")
+            tally.add(reason, message if dataset.manifest_path.name in message else f"{where}: {message}".rstrip(": "),
+                      dataset.location(index).removeprefix(f"{dataset.manifest_path}, "))
+    reasons = tally.as_dict()
     median_depth = round(float(np.median(medians)), 3) if medians else None
     valid = n - sum(reasons.values())
     hints = prior_hints(reasons, n, median_depth)
@@ -309,9 +310,8 @@ def _compute_locked(dataset: TraversalSet, out: Path, prior: GeometricPrior, siz
     }
     write_json(out / SUMMARY_JSON, summary)
     if n and not valid:
-        counts = ", ".join(f"{k}: {v}" for k, v in reasons.items())
         raise NothingProducedError(
-            f"no frame of {dataset.manifest_path} has a valid prior (0 of {n}; by reason: {counts}); see "
+            f"no frame of {dataset.manifest_path} has a valid prior (0 of {n}; by reason: {tally.text()}); see "
             f"{out / SUMMARY_JSON}" + "".join(f"\nhint: {h}" for h in hints), reasons, hints, summary)
     return summary
 

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from gaft.data.image_header import ImageHeaderError, image_header
-from gaft.data.manifest import ManifestFileError, read_manifest
+from gaft.data.manifest import MIN_FRAME_SIDE, ManifestFileError, read_manifest, timestamp_problem
 from gaft.data.root import OUTSIDE_ROOT_HINT, RootGuard
 from gaft.errors import UserError
 
@@ -44,7 +44,9 @@ class ManifestError(UserError, ValueError):
         self.problems = list(problems)
         count = len(self.problems)
         listing = "\n".join(f"  {p}" for p in self.problems)
-        super().__init__(f"{count} problem{'s' if count != 1 else ''} in the hazard manifest:\n{listing}")
+        # one problem is one line (it names its file and line); several are listed under their count
+        super().__init__(f"1 problem in the hazard manifest: {self.problems[0]}" if count == 1 else
+                         f"{count} problems in the hazard manifest:\n{listing}")
 
 
 @dataclass(frozen=True)
@@ -125,6 +127,9 @@ class HazardManifest:
             line, get = entry.line, entry.values
             path, label_text, scenario = get["path"], get["label"], get["scenario"]
             frame_id = get.get("frame_id") or path
+            stamp = timestamp_problem(get.get("timestamp", ""))
+            if stamp:  # read by gaft detect --evaluate for the event metrics (docs/method.md §14 D2.3)
+                problems.append(ManifestProblem(name, line, stamp))
             if label_text == "1" and scenario:
                 positive_scenarios.add(scenario)
                 spellings.setdefault(scenario.casefold(), {}).setdefault(scenario, line)
@@ -198,13 +203,16 @@ class HazardManifest:
 
 
 def _unreadable(path: Path, decode: bool) -> str | None:
-    """Why ``path`` is not a usable image (its header, its end, or with ``decode`` its pixels), or None."""
+    """Why ``path`` is not a usable image (its header, its end, its size, or with ``decode`` its pixels), or None."""
     try:
-        image_header(path)
+        header = image_header(path)
     except ImageHeaderError as exc:
         return str(exc)
     except OSError as exc:
         return f"it cannot be read ({exc.strerror or exc})"
+    if min(header.width, header.height) < MIN_FRAME_SIDE:
+        return (f"it is {header.width}×{header.height} pixels; a hazard frame needs at least "
+                f"{MIN_FRAME_SIDE}×{MIN_FRAME_SIDE}")
     if decode and cv2.imread(str(path), cv2.IMREAD_COLOR) is None:
         return "OpenCV cannot decode its pixels"
     return None

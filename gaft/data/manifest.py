@@ -27,6 +27,7 @@ from pathlib import Path
 from gaft.errors import UserError
 
 BOM = "\ufeff"
+MIN_FRAME_SIDE = 4  # pixels: a smaller frame (a 1×1 placeholder) holds no scene to featurise or fit a plane to
 
 
 class ManifestFileError(UserError, ValueError):
@@ -125,3 +126,19 @@ def _not_utf8(values: Sequence[str]) -> str | None:
                 return (f"not UTF-8 text (byte 0x{byte:02x} in {value.encode('utf-8', 'surrogateescape')!r}); "
                         "save the manifest as UTF-8")
     return None
+
+
+def timestamp_problem(value: str) -> str | None:
+    """Why a ``timestamp`` value is not a time in seconds (a finite number, e.g. since the epoch), or None.
+
+    An empty value is no timestamp; ``yesterday``, ``nan`` or ``1e400`` are refused.
+    """
+    import math
+
+    if not value:
+        return None
+    try:
+        seconds = float(value)
+    except ValueError:
+        return f"timestamp {value!r} is not a number of seconds"
+    return None if math.isfinite(seconds) else f"timestamp {value!r} is not a finite number of seconds"

@@ -30,7 +30,7 @@ import numpy as np
 
 from gaft.camera import Camera
 from gaft.data.image_header import ImageHeaderError, image_header
-from gaft.data.manifest import ManifestFileError, read_manifest
+from gaft.data.manifest import MIN_FRAME_SIDE, ManifestFileError, read_manifest, timestamp_problem
 from gaft.data.root import OUTSIDE_ROOT_HINT, RootGuard
 from gaft.errors import UserError
 from gaft.io import file_sha256, numpy_file_problem
@@ -153,6 +153,13 @@ def load_camera(path: str | os.PathLike) -> CameraFile:
     return CameraFile(camera, DepthEncoding(depth_scale, depth_max), where, tuple(warnings))
 
 
+def _listing(problems: list[str], path: Path) -> str:
+    """One problem on one line (it names its file and line); several, one per line under a count."""
+    if len(problems) == 1:
+        return problems[0]
+    return f"{len(problems)} problems in {path}:\n  " + "\n  ".join(problems)
+
+
 # files ----------------------------------------------------------------------------------------
 
 
@@ -254,6 +261,7 @@ class _Row:
     depth: str
     sequence: str
     camera: str
+    timestamp: float | None = None  # seconds, where the manifest has a timestamp column
 
 
 class TraversalSet:
@@ -282,7 +290,7 @@ class TraversalSet:
                          for r in self._rows for col, p in (("rgb", r.rgb), ("depth", r.depth))
                          if not (self.root / p).is_file()]
         if problems:
-            raise DatasetError(f"{len(problems)} problem(s) in {self.manifest_path}:\n  " + "\n  ".join(problems))
+            raise DatasetError(_listing(problems, self.manifest_path))
 
     def _read_manifest(self) -> list[_Row]:
         path = self.manifest_path
@@ -306,16 +314,20 @@ class TraversalSet:
                 problems.append(f"{path}, line {line}: rgb {get['rgb']!r} must be one of {RGB_SUFFIXES}")
             if get["depth"] and Path(get["depth"]).suffix.lower() not in DEPTH_SUFFIXES:
                 problems.append(f"{path}, line {line}: depth {get['depth']!r} must be one of {DEPTH_SUFFIXES}")
+            stamp = timestamp_problem(get.get("timestamp", ""))
+            if stamp:
+                problems.append(f"{path}, line {line}: {stamp}")
             for name in (n for n in ("rgb", "depth", "camera") if guard is not None and get.get(n)):
                 outside = guard.problem(get[name])
                 if outside:
                     problems.append(f"{path}, line {line}: {name} path {get[name]!r} leaves the dataset root "
                                     f"{self.root}: {outside}")
             rows.append(_Row(line, get["rgb"], get["depth"], get.get("sequence", ""),
-                             get.get("camera") or DEFAULT_CAMERA))
+                             get.get("camera") or DEFAULT_CAMERA, float(get["timestamp"]) if get.get("timestamp")
+                             and not stamp else None))
         if problems:
             hint = f"\n({OUTSIDE_ROOT_HINT})" if any("leaves the dataset root" in p for p in problems) else ""
-            raise DatasetError(f"{len(problems)} problem(s) in {path}:\n  " + "\n  ".join(problems) + hint)
+            raise DatasetError(_listing(problems, path) + hint)
         if not rows:
             raise DatasetError(f"{path}: no frames listed")
         return rows
@@ -350,6 +362,11 @@ class TraversalSet:
     @property
     def frame_ids(self) -> list[str]:
         return [Path(r.rgb).stem for r in self._rows]
+
+    @property
+    def timestamps(self) -> list[float | None]:
+        """Timestamp of every frame in seconds, in manifest order (None where the manifest gives none)."""
+        return [r.timestamp for r in self._rows]
 
     @property
     def sequences(self) -> list[str]:
@@ -400,6 +417,9 @@ class TraversalSet:
             depth = read_depth(path, file.depth)
         except FrameError as exc:
             raise self._frame_error(i, exc) from exc
+        if min(depth.shape) < MIN_FRAME_SIDE:
+            raise FrameError("too_small", f"depth file {path} is {depth.shape[1]}×{depth.shape[0]} pixels; a frame "
+                                          f"needs at least {MIN_FRAME_SIDE}×{MIN_FRAME_SIDE} ({self.location(i)})")
         if depth.shape != camera.shape:
             raise FrameError("size_mismatch", f"depth file {path} is {depth.shape[1]}x{depth.shape[0]} but camera "
                                               f"{file.path} says {camera.width}x{camera.height} "

@@ -70,8 +70,12 @@ class FeatureTable:
     def _coerce_and_check(self) -> list[str]:
         problems: list[str] = []
         features = np.asarray(self.features)
-        if features.ndim != 2 or features.dtype.kind not in "fiu":
-            kind = " (complex: the imaginary part would be dropped)" if features.dtype.kind == "c" else ""
+        if features.ndim != 2 or features.dtype.kind != "f":
+            # integers are no pooled embedding (a label or index array saved under the wrong key), and a cast
+            # would hide it; complex values would lose their imaginary part
+            numbers = " (features are the pooled float embeddings gaft writes, not integers or booleans)"
+            kind = {"c": " (complex: the imaginary part would be dropped)", "i": numbers, "u": numbers,
+                    "b": numbers}.get(features.dtype.kind, "")
             return [f"key 'features' must be a real float array [N, D], got dtype {features.dtype}{kind} shape "
                     f"{features.shape}"]
         self.features = features.astype(np.float32, copy=False)

@@ -37,7 +37,7 @@ from gaft.modules.losses import geo_loss, kl_loss, stage1_loss, warmup_cosine
 log = logging.getLogger(__name__)
 
 
-class NonFiniteLossError(FloatingPointError):
+class NonFiniteLossError(UserError, FloatingPointError):
     """The Stage 1 loss became NaN or infinite; the message names the step and the batch's frames."""
 
 
@@ -111,6 +111,7 @@ class GeoAnchoredAdaptation(pl.LightningModule):
         self.ablation = _ablation(ablation)
         self.strict_loading = False  # checkpoints hold the adapter only: the frozen backbone comes from its config
         self._excluded: Counter[str] = Counter()
+        self._first_excluded: dict[str, str] = {}  # reason → why its first frame was left out (file, line)
         self._seen = 0
         self.geo_steps = 0  # training steps of this run whose batch had a frame with a valid prior
 
@@ -186,6 +187,9 @@ class GeoAnchoredAdaptation(pl.LightningModule):
         if bool(ok.any()):
             self.geo_steps += 1
         self._excluded.update(reason for reason, good in zip(batch["reason"], ok.tolist()) if not good)
+        for reason, detail, good in zip(batch["reason"], batch.get("detail") or batch["frame_id"], ok.tolist()):
+            if not good:
+                self._first_excluded.setdefault(reason, detail)  # named in the message when no frame is left
         self.log("train/excluded_frames", float((~ok).sum()), on_step=False, on_epoch=True, reduce_fx="sum",
                  sync_dist=True, batch_size=len(ok))
 
@@ -194,7 +198,8 @@ class GeoAnchoredAdaptation(pl.LightningModule):
         if self._trainer is not None:  # every rank decides alike
             used = int(self.trainer.strategy.reduce(torch.tensor(float(used), device=self.device), reduce_op="sum"))
         if used == 0:
-            reasons = ", ".join(f"{k}: {v}" for k, v in sorted(self._excluded.items())) or "none recorded"
+            reasons = ", ".join(f"{k}: {v}" + (f" (first: {self._first_excluded[k]})" if self._first_excluded.get(k)
+                                                else "") for k, v in sorted(self._excluded.items())) or "none recorded"
             raise NothingToLearnError(
                 f"epoch {self.current_epoch}: every training frame was left out of L_geo (reasons: {reasons}); "
                 "the fit would anchor nothing and no adapter is written. Check the traversal set with "

@@ -41,7 +41,11 @@ class PriorFileError(UserError, ValueError):
     """One frame's npz cannot be read; the message names the file and says why."""
 
 
-class PriorLockedError(RuntimeError):
+class PriorRecordError(UserError, ValueError):
+    """A folder's ``prior.json`` cannot be read or is not a prior record; the message names it."""
+
+
+class PriorLockedError(UserError, RuntimeError):
     """Another process holds the prior folder's lock; the message names the lock file and its pid."""
 
 
@@ -82,6 +86,35 @@ def read_record(out_dir: str | os.PathLike) -> dict | None:
     if not isinstance(record, dict):
         raise ValueError(f"{path} is not a prior record: expected a JSON object with format, prior, preprocess")
     return record
+
+
+def record_mismatch(out_dir: str | os.PathLike, wanted: dict, recorded_as: str = "in the folder",
+                    requested_as: str = "requested") -> tuple[dict | None, str | None]:
+    """``(record, why)``: the folder's ``prior.json`` (None when it has none) and why it cannot serve priors
+    made as ``wanted`` (a :func:`cache_record`): another cache format, or every differing key of format,
+    prior and preprocessing with both values; ``why`` is None when it can. The one check of a folder's
+    parameters, for ``gaft prior`` (resume or refuse) and Stage 1 loaders (refuse).
+
+    Raises :class:`PriorRecordError` when ``prior.json`` cannot be read.
+    """
+    from gaft.records import differences
+
+    path = Path(out_dir) / PRIOR_JSON
+    try:
+        record = read_record(out_dir)
+    except ValueError as exc:
+        raise PriorRecordError(str(exc)) from exc
+    if record is None:
+        return None, None
+    stale = old_format_message(path, record)
+    if stale:
+        return record, stale
+    found = parameters(record)
+    if found == wanted:
+        return record, None
+    form = f"{{key}}: {{recorded}} {recorded_as}, {{requested}} {requested_as}"
+    details = "; ".join(differences(found, wanted, form))
+    return record, f"{path} was made with other parameters ({details})"
 
 
 def prior_file(out_dir: str | os.PathLike, frame_id: str) -> Path:

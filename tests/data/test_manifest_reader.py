@@ -74,3 +74,25 @@ def test_an_image_whose_header_claims_a_huge_size_is_refused_per_line(tmp_path):
     with pytest.raises(FrameError, match=r"100000.*manifest\.csv, line 2") as info:
         TraversalSet(root).frame(0)
     assert info.value.reason == "unreadable_file"
+
+
+def test_timestamps_that_are_not_numbers_are_refused_and_odd_ones_warned_about(tmp_path):
+    from gaft.data.check import timestamp_warnings
+
+    root = write_set(tmp_path / "s", [np.ones((24, 32), np.float32)] * 4, SMALL)
+    rows = (root / "manifest.csv").read_text().splitlines()
+    stamped = [rows[0] + ",timestamp"] + [f"{row},{t}" for row, t in zip(rows[1:], ["10", "yesterday", "nan", ""],
+                                                                             strict=True)]
+    (root / "manifest.csv").write_text("\n".join(stamped) + "\n")
+    with pytest.raises(DatasetError) as info:
+        TraversalSet(root)
+    assert "line 3: timestamp 'yesterday' is not a number of seconds" in str(info.value)
+    assert "line 4: timestamp 'nan' is not a finite number" in str(info.value) and "line 5" not in str(info.value)
+    stamped = [rows[0] + ",timestamp"] + [f"{row},{t}" for row, t in zip(rows[1:], ["10", "12", "11", "5e9"],
+                                                                             strict=True)]
+    (root / "manifest.csv").write_text("\n".join(stamped) + "\n")
+    warnings = timestamp_warnings(TraversalSet(root), now=1e9)
+    assert len(warnings) == 2, warnings
+    assert "1 timestamp(s) lie in the future" in warnings[0] and "line 5" in warnings[0]
+    assert "backwards 1 time(s)" in warnings[1] and "line 4: 11.000 s after 12.000 s (line 3)" in warnings[1]
+    assert timestamp_warnings(TraversalSet(root), now=6e9) == [warnings[1]]

@@ -18,6 +18,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from gaft.errors import UserError
 from gaft.evaluation.provenance import adapter_record, backbones, lora_scale
 from gaft.evaluation.report.cells import csv_text, jsonable
 from gaft.evaluation.report.events import EVENT_TABLE_COLUMNS, event_table, event_table_markdown
@@ -38,13 +39,21 @@ from gaft.evaluation.report.tables import (
 )
 from gaft.evaluation.report.text import checked_references, collect_notes, protocol_text, report_markdown
 from gaft.evaluation.runs import load_runs
+from gaft.evaluation.schema import RESULTS_FILE, SUMMARY_FILE
 from gaft.io import atomic_write
+
+DEFAULT_REFERENCE = "gaft_qkv_mlp"
+
+
+class ReportError(UserError, ValueError):
+    """A report asked for something its run directories do not hold (a reference method, a run that did not
+    finish); the message names it."""
 
 
 def build_report(
     run_dirs: Sequence[str | Path] | str | Path,
     out_dir: str | Path,
-    reference: str = "gaft_qkv_mlp",
+    reference: str = DEFAULT_REFERENCE,
     draws: int = 10_000,
     seed: int = 0,
     progress: bool = False,
@@ -55,7 +64,8 @@ def build_report(
         run_dirs: run directories (with summary.json and results.csv) or folders searched for them; Stage 1
             folders (with stage1_evidence.json) may be given too, their evidence joins the Stage 1 table.
         out_dir: where the tables, figure and report.md are written (atomically).
-        reference: the method every other Table 1 method is compared with in paired ΔF2.
+        reference: the method every other Table 1 method is compared with in paired ΔF2; one that is not among
+            the runs is refused (the default only earns a note: a study without a GAFT method has no ΔF2).
         draws: hierarchical-bootstrap draws per comparison.
         seed: seed of the bootstrap and of the figure's jitter.
         progress: show a progress bar over the bootstrap comparisons.
@@ -69,8 +79,11 @@ def build_report(
     if draws < 1:
         raise ValueError(f"draws must be at least 1, got {draws}")
     out = Path(out_dir)
+    report_notes: list[str] = incomplete_runs(run_dirs)  # a folder given that holds no finished run is refused
     evaluations = load_runs(run_dirs)  # a Stage 1 folder among them holds no run directory and adds none
-    report_notes: list[str] = []
+    if reference not in evaluations.labels() and reference != DEFAULT_REFERENCE:
+        raise ReportError(f"reference method {reference!r} is not among the runs (methods: "
+                          f"{', '.join(sorted(evaluations.labels()))}); pass one of them as the reference")
     summary_notes = collect_notes(evaluations)
     protocol = protocol_text(evaluations, report_notes)
     refs = checked_references(evaluations, report_notes)
@@ -162,3 +175,31 @@ def build_report(
     result = jsonable(result)
     atomic_write(files["report.json"], json.dumps(result, indent=2, allow_nan=False) + "\n")
     return result
+
+
+def incomplete_runs(run_dirs: Sequence[str | Path]) -> list[str]:
+    """Notes naming the unfinished run directories below the folders given (one of the two files missing);
+    :class:`ReportError` when a folder given holds no finished run and no Stage 1 evidence at all.
+
+    A report of "1 run directory" from two folders given would otherwise drop the unfinished one in silence.
+    """
+    notes = []
+    for given in (Path(p) for p in run_dirs):
+        if not given.is_dir():
+            continue  # load_runs names it
+        found = {p.parent for name in (SUMMARY_FILE, RESULTS_FILE) for p in given.rglob(name)}
+        if (given / SUMMARY_FILE).is_file() or (given / RESULTS_FILE).is_file():
+            found.add(given)
+        done = {d for d in found if (d / SUMMARY_FILE).is_file() and (d / RESULTS_FILE).is_file()}
+        unfinished = sorted(found - done)
+        if not done and not any(given.rglob("stage1_evidence.json")):
+            what = (f"{_missing(unfinished[0])} in {unfinished[0]}: an evaluation that did not finish? Run it "
+                    "again (it resumes), or leave it out") if unfinished else \
+                f"no {SUMMARY_FILE} and {RESULTS_FILE} below it (expected a run directory or a folder of them)"
+            raise ReportError(f"{given}: not a finished run directory: {what}")
+        notes += [f"{d}: left out, not a finished run directory ({_missing(d)})" for d in unfinished]
+    return notes
+
+
+def _missing(folder: Path) -> str:
+    return " and ".join(f"{name} missing" for name in (SUMMARY_FILE, RESULTS_FILE) if not (folder / name).is_file())
