@@ -28,8 +28,13 @@ import torch
 from gaft.data.hazard import HazardManifest
 from gaft.data.preprocess import normalize_rgb, preprocess
 from gaft.deploy.network import DetectorNetwork
+from gaft.errors import UserError
 from gaft.evaluation.events import evaluate_events, parse_alarm
 from gaft.io import file_sha256
+
+
+class ExportGateError(UserError, ValueError):
+    """A gate that cannot run as asked (a budget out of range)."""
 
 
 @dataclass(frozen=True)
@@ -52,6 +57,11 @@ class GateBudget:
     max_event_recall_drop: float = 0.0
     max_lead_drop_frames: float = 1.0
     max_false_alarm_increase_per_1k: float = 1.0
+
+    def __post_init__(self) -> None:
+        for key, value in asdict(self).items():
+            if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value) or value < 0:
+                raise ExportGateError(f"--budget.{key} must be a finite number >= 0, got {value!r}")
 
 
 @dataclass

@@ -155,6 +155,11 @@ def test_the_gate_refuses_a_set_of_another_camera_size(parts, tmp_path, capsys):
     assert not (tmp_path / "d").exists()
 
 
+def test_a_budget_out_of_range_is_refused():
+    with pytest.raises(ValueError, match=r"--budget.max_logit_delta must be a finite number >= 0, got -1"):
+        GateBudget(max_logit_delta=-1)
+
+
 class _Resizing(nn.Module):
     def forward(self, rgb):
         x = F.interpolate(rgb.permute(0, 3, 1, 2).float(), size=(8, 8), mode="bicubic")
