@@ -255,7 +255,10 @@ def batch(tmp_path_factory):
     cases = {name: [*fit, *argv] for name, (argv, *_) in FIT_VALUES.items()}
     cases["fit: adapter file as --ckpt_path"] = [*fit, "--ckpt_path", "x.adapter.safetensors"]
     cases["fit: truncated checkpoint"] = [*fit, "--ckpt_path", "truncated.ckpt"]
-    cases["probe fit: adapter MISSING"] = ["probe", "fit", "--model.adapter", "MISSING", "--out", "p"]
+    cases["probe fit: adapter MISSING"] = ["probe", "fit", "--config", str(REPO / "configs/probe/gaft.yaml"),
+                                           "--data.root", "/nonexistent", "--model.backbone.name", "tiny",
+                                           "--model.adapter", "MISSING", "--model.method", "x", "--model.run", "0",
+                                           "--out", "p"]
     cases["test: adapter without its JSON"] = ["test", "--config", str(REPO / "configs/probe/gaft.yaml"),
                                                "--data.root", "/nonexistent", "--model.backbone.name", "tiny",
                                                "--model.adapter", "ad.safetensors", "--model.method", "x"]
@@ -291,7 +294,7 @@ def test_ckpt_path_that_is_no_checkpoint_names_its_file(batch):
 
 
 def test_a_tool_command_refusal_is_one_line(batch):
-    located_line(batch["probe fit: adapter MISSING"], "probe")
+    located_line(batch["probe fit: adapter MISSING"], "probe", "MISSING", "does not exist")
     located_line(batch["study: a list"], "study", "list.yaml", "holds a list")
     located_line(batch["loso: a list"], "loso", "list.yaml", "holds a list")
 

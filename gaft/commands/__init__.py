@@ -84,7 +84,7 @@ def run_command(name: str, module: ModuleType, argv: list[str]) -> int:
 
     from jsonargparse import ArgumentError
 
-    from gaft.errors import config_error
+    from gaft.errors import config_error, user_error_in
 
     parser = build_parser(name, module)
     parsed = None
@@ -92,8 +92,9 @@ def run_command(name: str, module: ModuleType, argv: list[str]) -> int:
         parsed = parser.parse_args(argv)
         cfg = parser.instantiate_classes(parsed)  # dataclass groups, class_path values → objects
     except (ArgumentError, ValueError, TypeError) as err:
-        # a value the parser or a constructor refused: one line with its key (not jsonargparse's dump)
-        located = config_error(err, parsed.as_dict() if parsed is not None else None)
+        # a value the parser or a constructor refused: one line with its key (not jsonargparse's dump); a
+        # constructor's own user error (a missing file) already names what is wrong
+        located = user_error_in(err) or config_error(err, parsed.as_dict() if parsed is not None else None)
         print(f"gaft {name}: {located or err}\nRun 'gaft {name} --help' for the options.", file=sys.stderr)
         return 2
     verbs: dict[str, Verb] | None = getattr(module, "VERBS", None)
