@@ -266,18 +266,7 @@ def evaluate_events(
             needs only the counts, leaves it empty.
     """
     k, n = parse_alarm((k, n))
-    above = np.asarray(above, dtype=bool)
-    label = np.asarray(label).astype(bool)
-    sequence = np.asarray(sequence)
-    if not (above.shape == label.shape == sequence.shape) or above.ndim != 1:
-        raise ValueError(f"above, label and sequence must be [N] arrays of one length, got {above.shape}, "
-                         f"{label.shape}, {sequence.shape}")
-    if timestamp is not None:
-        timestamp = np.asarray(timestamp, dtype=np.float64)
-        if timestamp.shape != above.shape:
-            raise ValueError(f"timestamp must be [N] = {above.shape}, got {timestamp.shape}")
-        if not np.isfinite(timestamp).all():  # a partial clock orders nothing reliably: input order, no seconds
-            timestamp = None
+    above, label, sequence, timestamp = _frames(above, label, sequence, timestamp)
     order, code = time_order(sequence, timestamp)
     on, pos = above[order], label[order]
     alarm = temporal_alarm(on, k, n, code)
@@ -307,31 +296,13 @@ def evaluate_events(
     onsets = alarm_onsets(alarm, code) & normal
     normal_frames = int(normal.sum())
     false_alarms = int(onsets.sum())
-    normal_seconds = math.nan
-    if ts is not None and normal_frames:
-        normal_code = seq_of[normal]
-        nts = ts[normal]
-        per, pooled = _median_interval(nts, normal_code)
-        seqs = np.unique(normal_code)
-        t_min = np.full(n_seq, np.inf)
-        t_max = np.full(n_seq, -np.inf)
-        np.minimum.at(t_min, normal_code, nts)
-        np.maximum.at(t_max, normal_code, nts)
-        step = np.where(np.isnan(per[seqs]), pooled, per[seqs])
-        normal_seconds = float(np.sum(t_max[seqs] - t_min[seqs] + step))
+    normal_seconds = _normal_seconds(ts, normal, seq_of, n_seq) if ts is not None and normal_frames else math.nan
     events, hits = int(failure.sum()), int(detected.sum())
     outcomes: list[EventOutcome] = []
     if names:
         seq_names = np.asarray(sequence)[order][starts].astype(str)
         positives = np.bincount(seq_of[pos & in_window], minlength=n_seq)
-        for s in np.flatnonzero(failure):
-            ok = bool(detected[s])
-            outcomes.append(EventOutcome(
-                sequence=str(seq_names[s]), frames=int(last_pos[s]) + 1, positives=int(positives[s]), detected=ok,
-                first_alarm=int(first[s]) if ok else None, last_pre_intervention=int(last_pos[s]),
-                lead_frames=int(lead[s]) if ok else None,
-                lead_seconds=float(lead_s[s]) if ok and not math.isnan(lead_s[s]) else None,
-            ))  # fmt: skip
+        outcomes = _outcomes(seq_names, failure, detected, last_pos, positives, first, lead, lead_s)
     return EventReport(
         k=k,
         n=n,
@@ -349,3 +320,48 @@ def evaluate_events(
         alarm_frame_rate=float(np.mean(alarm[normal])) if normal_frames else math.nan,
         outcomes=outcomes,
     )
+
+
+def _frames(above, label, sequence, timestamp) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """The inputs of :func:`evaluate_events` as checked [N] arrays; a clock with a gap counts as none."""
+    above = np.asarray(above, dtype=bool)
+    label = np.asarray(label).astype(bool)
+    sequence = np.asarray(sequence)
+    if not (above.shape == label.shape == sequence.shape) or above.ndim != 1:
+        raise ValueError(f"above, label and sequence must be [N] arrays of one length, got {above.shape}, "
+                         f"{label.shape}, {sequence.shape}")
+    if timestamp is not None:
+        timestamp = np.asarray(timestamp, dtype=np.float64)
+        if timestamp.shape != above.shape:
+            raise ValueError(f"timestamp must be [N] = {above.shape}, got {timestamp.shape}")
+        if not np.isfinite(timestamp).all():  # a partial clock orders nothing reliably: input order, no seconds
+            timestamp = None
+    return above, label, sequence, timestamp
+
+
+def _normal_seconds(ts: np.ndarray, normal: np.ndarray, seq_of: np.ndarray, n_seq: int) -> float:
+    """Seconds the normal sequences cover: each one's span plus one frame interval (its own median, else pooled)."""
+    normal_code = seq_of[normal]
+    nts = ts[normal]
+    per, pooled = _median_interval(nts, normal_code)
+    seqs = np.unique(normal_code)
+    t_min = np.full(n_seq, np.inf)
+    t_max = np.full(n_seq, -np.inf)
+    np.minimum.at(t_min, normal_code, nts)
+    np.maximum.at(t_max, normal_code, nts)
+    step = np.where(np.isnan(per[seqs]), pooled, per[seqs])
+    return float(np.sum(t_max[seqs] - t_min[seqs] + step))
+
+
+def _outcomes(seq_names, failure, detected, last_pos, positives, first, lead, lead_s) -> list[EventOutcome]:
+    """One :class:`EventOutcome` per failure sequence (all arrays are [S], by sequence)."""
+    outcomes = []
+    for s in np.flatnonzero(failure):
+        ok = bool(detected[s])
+        outcomes.append(EventOutcome(
+            sequence=str(seq_names[s]), frames=int(last_pos[s]) + 1, positives=int(positives[s]), detected=ok,
+            first_alarm=int(first[s]) if ok else None, last_pre_intervention=int(last_pos[s]),
+            lead_frames=int(lead[s]) if ok else None,
+            lead_seconds=float(lead_s[s]) if ok and not math.isnan(lead_s[s]) else None,
+        ))  # fmt: skip
+    return outcomes

@@ -40,19 +40,16 @@ from gaft.errors import UserError
 from gaft.evaluation import schema
 from gaft.evaluation.chunk import ChunkOutput, evaluate_chunk
 from gaft.evaluation.features import FeatureTable, load_features
-from gaft.evaluation.metrics import always_positive_fbeta, stratified_random_fbeta
 from gaft.evaluation.protocol_log import log_chunk, log_hparams, progress_bar, tensorboard_writer
 from gaft.evaluation.schema import RESULT_COLUMNS, RESULTS_FILE, SUMMARY_FILE
 from gaft.evaluation.splits import LosoSplitter
+from gaft.evaluation.summary import SUMMARY_PASSTHROUGH, summarise, summary_notes
 from gaft.heads.probe import ProbeConfig
 from gaft.io import atomic_write
 from gaft.records import differences
 
 PROTOCOL_FILE = "protocol.json"
-SUMMARY_METRICS = ("f2", "recall", "precision", "inner_cv_f2", "outer_train_f2", "predicted_positive_rate",
-                   "event_recall", "mean_lead_frames", "false_alarms_per_1k")
 BACKENDS = ("batched", "sequential")
-SUMMARY_PASSTHROUGH = ("group", "setting", "table")  # read by the report when present in the features' meta
 
 
 class ProtocolError(UserError, ValueError):
@@ -87,68 +84,6 @@ def _complete_prefix(rows: list[dict[str, Any]], k: int) -> int:
     while seen.get(r) == set(range(k)):
         r += 1
     return r
-
-
-# summary ----------------------------------------------------------------------------------------
-
-
-def summarise(
-    rows: list[dict[str, Any]],
-    table: FeatureTable,
-    settings: Mapping[str, Any],
-    repetitions: int,
-    header: Mapping[str, Any],
-    notes: list[str],
-) -> dict[str, Any]:
-    """``summary.json`` content from the result rows of repetitions ``0 .. repetitions-1``."""
-    rows = [r for r in rows if r["repetition"] < repetitions]
-    reps = sorted({r["repetition"] for r in rows})
-    index = {rep: i for i, rep in enumerate(reps)}
-    rep_of = np.array([index[r["repetition"]] for r in rows], dtype=np.int64)
-
-    def repetition_scores(name: str) -> np.ndarray:
-        # mean over the directions where the value is defined (event columns can be NaN); NaN where none is
-        values = np.array([r[name] for r in rows], dtype=np.float64)
-        known = ~np.isnan(values)
-        count = np.bincount(rep_of, weights=known, minlength=len(reps))
-        total = np.bincount(rep_of, weights=np.where(known, values, 0.0), minlength=len(reps))
-        return np.where(count > 0, total / np.maximum(count, 1), np.nan)
-
-    def mean_sd(values: np.ndarray) -> dict[str, float | None]:
-        values = values[~np.isnan(values)]
-        if len(values) == 0:
-            return {"mean": None, "sd": None}
-        sd = float(np.std(values, ddof=1)) if len(values) > 1 else None
-        return {"mean": float(np.mean(values)), "sd": sd}
-
-    totals = np.array([r["tp"] + r["fp"] + r["fn"] + r["tn"] for r in rows], dtype=np.float64)
-    positives = np.array([r["tp"] + r["fn"] for r in rows], dtype=np.float64)
-    prevalence = float(np.mean(positives / totals)) if rows else math.nan
-    beta = float(settings["beta"])
-    return {
-        **header,
-        "protocol": {
-            "seed": settings["seed"],
-            "repetitions": int(repetitions),
-            "folds": settings["folds"],
-            "beta": beta,
-            "normal_split_by": settings["normal_split_by"],
-            "scenarios": list(settings["scenarios"]),
-        },
-        "repetitions_done": len(reps),
-        "counts": table.counts(),
-        "metrics": {name: mean_sd(repetition_scores(name)) for name in SUMMARY_METRICS},
-        "zero_recall_rate": float(np.mean([r["zero_recall"] for r in rows])) if rows else None,
-        "references": {
-            "prevalence": prevalence,
-            "stratified_random_f2": float(stratified_random_fbeta(prevalence, beta)),
-            "always_hazard_f2": float(always_positive_fbeta(prevalence, beta)),
-        },
-        "notes": notes,
-    }
-
-
-# the protocol -----------------------------------------------------------------------------------
 
 
 def _check_settings(out: Path, settings: dict[str, Any]) -> None:
@@ -288,27 +223,7 @@ def run_protocol(
     run = table_meta.get("run") if run is None else run
     adapter_params = given.pop("adapter_params", None)
     adapter_params = int(table_meta.get("adapter_params") or 0) if adapter_params is None else int(adapter_params)
-    settings = json.loads(
-        json.dumps(
-            {
-                "seed": int(cfg.seed),
-                "folds": int(cfg.folds),
-                "beta": float(cfg.beta),
-                "normal_split_by": cfg.normal_split_by,
-                "scenarios": splitter.scenarios,
-                "probe": cfg.probe.to_dict(),
-                "chunk": int(cfg.chunk),
-                "backend": cfg.backend,
-                "device": str(cfg.device or "cpu"),
-                "features": table.fingerprint(),
-                "method": method,
-                "run": run,
-                # keys only present when used, so the protocol.json of earlier evaluations still matches
-                **({"features_per_split": True} if features_for is not None else {}),
-                **({"method_settings": dict(method_settings)} if method_settings is not None else {}),
-            }
-        )
-    )
+    settings = _settings(table, splitter, cfg, method, run, features_for is not None, method_settings)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     _check_settings(out, settings)
@@ -331,45 +246,42 @@ def run_protocol(
             writer.close()
         raise
 
-    header = {
-        "method": method,
-        "run": run,
-        "adapter_params": adapter_params,
-        "pooling": table_meta.get("pooling"),
-    }
-    for key in SUMMARY_PASSTHROUGH:
-        if key in table_meta:
-            header[key] = table_meta[key]
+    header = {"method": method, "run": run, "adapter_params": adapter_params, "pooling": table_meta.get("pooling")}
+    header.update({key: table_meta[key] for key in SUMMARY_PASSTHROUGH if key in table_meta})
     header.update(given)
-    notes = [
-        f"F_beta with beta={cfg.beta:g}; recall is 0 without positives and precision is 0 where a direction "
-        "predicts no hazard",
-        "mean and SD (ddof=1) over repetition scores; a repetition score is the mean over its "
-        f"{k} directions",
-        "references use the mean test prevalence over the evaluated directions",
-    ]
-    if table.sequence is None:
-        notes.append("event-level columns (events, event_recall, mean_lead_frames, false_alarms, "
-                     "false_alarms_per_1k) are empty: the features have no 'sequence' key")
-    else:
-        split_note = (" (normal_split_by=frame: a normal sequence is represented by its test frames, whose "
-                      "neighbours in that order may lie apart in time)") if cfg.normal_split_by == "frame" else ""
-        notes.append(
-            "event level (1/1 alarm at the probe's threshold, frames in feature-table order): event recall is the "
-            "share of the held-out scenario's sequences with a test frame at or above the threshold, lead the "
-            "frames from the first such frame to the sequence's last; false alarms are alarm onsets on the test "
-            f"normals grouped by sequence, per 1,000 test normal frames{split_note}"
-        )
-    if cfg.backend != "batched":
-        notes.append(f"probes trained by the {cfg.backend} backend")
-    notes += [str(n) for n in table_meta.get("notes", []) if isinstance(table_meta.get("notes"), list)]
-    notes += notes_extra
+    notes = summary_notes(table, cfg.beta, cfg.normal_split_by, cfg.backend, k) + notes_extra
     summary = summarise(rows, table, settings, cfg.repetitions, header, notes)
     atomic_write(out / SUMMARY_FILE, json.dumps(summary, indent=2))
     if writer is not None:
         log_hparams(writer, settings, summary)
         writer.close()
     return summary
+
+
+def _settings(table: FeatureTable, splitter: LosoSplitter, cfg: ProtocolConfig, method: str, run: int | None,
+              per_split: bool, method_settings: Mapping[str, Any] | None) -> dict[str, Any]:
+    """``protocol.json``'s settings (plain JSON values): what a resumed evaluation must share."""
+    return json.loads(
+        json.dumps(
+            {
+                "seed": int(cfg.seed),
+                "folds": int(cfg.folds),
+                "beta": float(cfg.beta),
+                "normal_split_by": cfg.normal_split_by,
+                "scenarios": splitter.scenarios,
+                "probe": cfg.probe.to_dict(),
+                "chunk": int(cfg.chunk),
+                "backend": cfg.backend,
+                "device": str(cfg.device or "cpu"),
+                "features": table.fingerprint(),
+                "method": method,
+                "run": run,
+                # keys only present when used, so the protocol.json of earlier evaluations still matches
+                **({"features_per_split": True} if per_split else {}),
+                **({"method_settings": dict(method_settings)} if method_settings is not None else {}),
+            }
+        )
+    )
 
 
 def _run_chunks(table, splitter, rows, out, cfg: ProtocolConfig, writer) -> list[dict[str, Any]]:

@@ -100,81 +100,76 @@ def build_report(
                               names)
     rows_stage1 = stage1_table(runs1)
 
-    if reference in evaluations.labels():
-        others = [lab for lab in labels if lab != reference]
-        if progress:
-            from rich.progress import Progress
+    paired = _paired(evaluations, reference, labels, draws, seed, report_notes, names, progress)
 
-            with Progress(transient=True) as bar:
-                task = bar.add_task(f"bootstrap ({draws} draws)", total=len(others))
-                paired = paired_table(
-                    evaluations, reference, labels, draws, seed, report_notes, progress=lambda: bar.advance(task),
-                    backbones=names,
-                )
-        else:
-            paired = paired_table(evaluations, reference, labels, draws, seed, report_notes, backbones=names)
-    else:
-        paired = []
-        report_notes.append(f"reference method {reference!r} is not among the runs; no paired ΔF2 computed")
-
-    markdown = {
-        "table1": table1_markdown(rows1),
-        "table2": table2_markdown(rows2),
-        "table3": table3_markdown(rows3),
-        "paired": paired_markdown(paired, reference, names),
-        "events": event_table_markdown(rows_events),
-        "stage1": stage1_markdown(rows_stage1),
-    }
-    png = figure2(evaluations, labels, paired, refs, reference, seed, names)
-    files: dict[str, Path] = {}
-    for name, columns, rows in (
-        ("table1", TABLE1_COLUMNS, rows1),
-        ("table2", TABLE2_COLUMNS, rows2),
-        ("table3", TABLE3_COLUMNS, rows3),
-        ("paired", PAIRED_COLUMNS, paired),
-        ("events", EVENT_TABLE_COLUMNS, rows_events),
-        ("stage1", STAGE1_COLUMNS, rows_stage1),
-    ):
-        files[f"{name}.md"] = out / f"{name}.md"
-        atomic_write(files[f"{name}.md"], markdown[name])
-        files[f"{name}.csv"] = out / f"{name}.csv"
-        atomic_write(files[f"{name}.csv"], csv_text(rows, columns))
+    markdown = {"table1": table1_markdown(rows1), "table2": table2_markdown(rows2), "table3": table3_markdown(rows3),
+                "paired": paired_markdown(paired, reference, names), "events": event_table_markdown(rows_events),
+                "stage1": stage1_markdown(rows_stage1)}
+    tables = {"table1": rows1, "table2": rows2, "table3": rows3, "paired": paired, "events": rows_events,
+              "stage1": rows_stage1}
+    files = _write_tables(out, tables, markdown)
     files["figure2.png"] = out / "figure2.png"
-    atomic_write(files["figure2.png"], png)
+    atomic_write(files["figure2.png"], figure2(evaluations, labels, paired, refs, reference, seed, names))
     for name, data in figure_files(runs1).items():
         files[name] = out / name
         atomic_write(files[name], data)
-    shown: dict[str, tuple[str, str]] = {}  # one figure per Stage 1 entry in report.md: its first run's
-    for row in rows_stage1:
-        if row["figure"] and row["entry"] not in shown:
-            run = "" if row["run"] is None else f", run {row['run']}"
-            shown[row["entry"]] = (f"{row['entry']}{run}", row["figure"])
+    shown = _stage1_figures_shown(rows_stage1)
     files["report.md"] = out / "report.md"
     atomic_write(
         files["report.md"],
         report_markdown(evaluations, markdown, refs, reference, draws, seed, protocol, summary_notes, report_notes,
-                        names, list(shown.values())),
+                        names, shown),
     )
     files["report.json"] = out / "report.json"
-    result = {
-        "reference": reference,
-        "draws": draws,
-        "seed": seed,
-        "references": refs,
-        "table1": rows1,
-        "table2": rows2,
-        "table3": rows3,
-        "paired": paired,
-        "events": rows_events,
-        "stage1": rows_stage1,
-        "backbones": {lab: {"name": b.name, "random_init": b.random_init, "text": b.text} for lab, b in found.items()},
-        "notes": summary_notes + report_notes,
-        "run_dirs": [str(i.path) for i in evaluations.runs],
-        "files": {k: str(v) for k, v in files.items()},
-    }
-    result = jsonable(result)
+    result = jsonable({"reference": reference, "draws": draws, "seed": seed, "references": refs, **tables,
+                       "backbones": {lab: {"name": b.name, "random_init": b.random_init, "text": b.text}
+                                     for lab, b in found.items()},
+                       "notes": summary_notes + report_notes, "run_dirs": [str(i.path) for i in evaluations.runs],
+                       "files": {k: str(v) for k, v in files.items()}})
     atomic_write(files["report.json"], json.dumps(result, indent=2, allow_nan=False) + "\n")
     return result
+
+
+def _paired(evaluations, reference: str, labels: list[str], draws: int, seed: int, report_notes: list[str],
+            names: dict[str, str], progress: bool) -> list[dict]:
+    """Paired ΔF2 of ``reference`` against the other Table 1 entries (none, with a note, without the reference)."""
+    if reference not in evaluations.labels():
+        report_notes.append(f"reference method {reference!r} is not among the runs; no paired ΔF2 computed")
+        return []
+    if not progress:
+        return paired_table(evaluations, reference, labels, draws, seed, report_notes, backbones=names)
+    from rich.progress import Progress
+
+    others = [lab for lab in labels if lab != reference]
+    with Progress(transient=True) as bar:
+        task = bar.add_task(f"bootstrap ({draws} draws)", total=len(others))
+        return paired_table(evaluations, reference, labels, draws, seed, report_notes,
+                            progress=lambda: bar.advance(task), backbones=names)
+
+
+TABLE_COLUMNS = {"table1": TABLE1_COLUMNS, "table2": TABLE2_COLUMNS, "table3": TABLE3_COLUMNS,
+                 "paired": PAIRED_COLUMNS, "events": EVENT_TABLE_COLUMNS, "stage1": STAGE1_COLUMNS}
+
+
+def _write_tables(out: Path, tables: dict[str, list[dict]], markdown: dict[str, str]) -> dict[str, Path]:
+    """``NAME.md`` and ``NAME.csv`` of every table, atomically; returns file name → path."""
+    files: dict[str, Path] = {}
+    for name, rows in tables.items():
+        files[f"{name}.md"] = out / f"{name}.md"
+        atomic_write(files[f"{name}.md"], markdown[name])
+        files[f"{name}.csv"] = out / f"{name}.csv"
+        atomic_write(files[f"{name}.csv"], csv_text(rows, TABLE_COLUMNS[name]))
+    return files
+
+
+def _stage1_figures_shown(rows_stage1: list[dict]) -> list[tuple[str, str]]:
+    """(caption, figure file) per Stage 1 entry for report.md: its first run's figure."""
+    shown: dict[str, tuple[str, str]] = {}
+    for row in rows_stage1:
+        if row["figure"] and row["entry"] not in shown:
+            run = "" if row["run"] is None else f", run {row['run']}"
+            shown[row["entry"]] = (f"{row['entry']}{run}", row["figure"])
+    return list(shown.values())
 
 
 def incomplete_runs(run_dirs: Sequence[str | Path]) -> list[str]:

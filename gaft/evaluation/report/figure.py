@@ -35,17 +35,27 @@ def figure2(
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.lines import Line2D
-
-    scores = repetition_scores(evaluations, "f2")
-    runs = run_stats(scores)
-    methods = method_stats(runs)
-    rng = np.random.default_rng(seed)
-    colours = plt.get_cmap("tab10")
 
     fig, (left, right) = plt.subplots(
         1, 2, figsize=(13.5, 5.4), gridspec_kw={"width_ratios": [1.75, 1.0]}, constrained_layout=True
     )
+    scores = repetition_scores(evaluations, "f2")
+    _draw_scores(left, scores, labels, np.random.default_rng(seed))
+    _score_axes(left, scores, labels, refs, short)
+    _draw_paired(right, paired, labels, short(reference), short)
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=150)
+    plt.close(fig)
+    return buffer.getvalue()
+
+
+def _draw_scores(left, scores, labels: Sequence[str], rng: np.random.Generator) -> None:
+    """Left panel: every repetition's F2 (jittered), each run's mean ± SD and each method's summary marker."""
+    import matplotlib.pyplot as plt
+
+    runs = run_stats(scores)
+    methods = method_stats(runs)
+    colours = plt.get_cmap("tab10")
     for x, label in enumerate(labels):
         colour = colours(x % 10)
         run_ids = runs.run[runs.label == label]  # [r]
@@ -84,6 +94,12 @@ def figure2(
             capsize=4,
             zorder=4,
         )
+
+
+def _score_axes(left, scores, labels: Sequence[str], refs: dict[str, float], short) -> None:
+    """Left panel: the trivial references as lines, ticks, labels and the legend."""
+    from matplotlib.lines import Line2D
+
     pi_line = left.axhline(refs["stratified_random_f2"], color="0.35", ls="--", lw=1.1, zorder=0)
     always_line = left.axhline(refs["always_hazard_f2"], color="tab:red", ls=":", lw=1.3, zorder=0)
     left.set_xticks(range(len(labels)), [_two_lines(short(lab)) for lab in labels])
@@ -115,7 +131,14 @@ def figure2(
     top = np.nanmax([*scores.score, refs["always_hazard_f2"]])
     left.set_ylim(min(0.0, np.nanmin(scores.score)) - 0.02, top * 1.12 + 0.12)  # headroom for the legend
 
-    short_ref = short(reference)
+
+
+def _draw_paired(right, paired: Sequence[dict], labels: Sequence[str], short_ref: str, short) -> None:
+    """Right panel: paired ΔF2 of the reference against each other entry, ours and the paper's, with intervals."""
+    import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+
+    colours = plt.get_cmap("tab10")
     if paired:
         y = np.arange(len(paired))[::-1]  # first comparison on top
         with_paper = False
@@ -156,11 +179,6 @@ def figure2(
         right.set_yticks([])
     right.set_xlabel(f"$\\Delta F_2$ = {short_ref} − other")
     right.set_title(f"Paired $\\Delta F_2$ of {short_ref}\n(hierarchical bootstrap, {CI_LEVEL:.0%} CI)")
-
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=150)
-    plt.close(fig)
-    return buffer.getvalue()
 
 
 def _two_lines(name: str) -> str:
