@@ -107,9 +107,9 @@ def pretrain(model, data, out: str | Path, max_steps: int, seed: int = 0, val_ev
     seconds = time.perf_counter() - start
     if trainer.global_step < max_steps:  # interrupted (Ctrl-C): last.ckpt resumes it
         raise KeyboardInterrupt
-    trainer.validate(model, datamodule=data, verbose=False)
-    losses = {k: round(float(v), 6) for k, v in trainer.callback_metrics.items()
-              if k.startswith(("train/", "val/"))}
+    losses = {k: round(float(v), 6) for k, v in trainer.callback_metrics.items() if k.startswith("train/")}
+    trainer.validate(model, datamodule=data, verbose=False)  # the final weights' held-out losses
+    losses.update({k: round(float(v), 6) for k, v in trainer.callback_metrics.items() if k.startswith("val/")})
     return write_outputs(out, model, data, record, max_steps, losses, seconds)
 
 
