@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from gaft.pipelines.study.plan import Step
+from gaft.pipelines.study.plan import Step, config_argv
 
 # Imported once by the fork server, so every step starts with them loaded. The server itself never runs
 # torch, so its children inherit no thread pools (forking a process whose OpenMP pool has run deadlocks).
@@ -34,10 +34,7 @@ PRELOAD = ("lightning.pytorch", "lightning.pytorch.cli", "gaft.pipelines.lightni
 
 def execute(command: str, configs: Sequence[str], values: Mapping[str, Any]) -> int:
     """Run one step in this process: the pipeline function of ``command`` on its configs and values."""
-    argv = []
-    for config in configs:
-        argv += ["--config", str(config)]
-    argv += ["--config", json.dumps(values)]
+    argv = config_argv(configs, values)
     if command == "supervised":
         from gaft.pipelines.supervised import instantiate
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import json
 import shlex
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -21,6 +21,17 @@ from gaft.pipelines.study.schema import Method, Study, StudyError, merge
 
 ADAPTER_FILE = "checkpoints/best.adapter.safetensors"
 COMMANDS = {"stage1": "fit", "probe": "test", "supervised": "supervised"}  # step kind → gaft command
+
+
+def config_argv(configs: Sequence[str | Path], values: Mapping[str, Any]) -> list[str]:
+    """A step's command arguments: each config file, then the values as one more config (JSON text).
+
+    The one place a study turns a step into arguments: the log's command line and the child's call use it.
+    """
+    argv: list[str] = []
+    for config in configs:
+        argv += ["--config", str(config)]
+    return [*argv, "--config", json.dumps(values)]
 
 
 @dataclass(frozen=True, eq=False)
@@ -54,11 +65,8 @@ class Step:
         return f"{self.method.id}{run}: {what[self.kind]}"
 
     def argv(self) -> list[str]:
-        """The command's arguments: each config file, then the values as one more config (JSON text)."""
-        argv = []
-        for config in self.configs:
-            argv += ["--config", config]
-        return [*argv, "--config", json.dumps(self.values)]
+        """The command's arguments (:func:`config_argv` of the step's configs and values)."""
+        return config_argv(self.configs, self.values)
 
     def command_line(self) -> str:
         """The equivalent shell command (what the step's log starts with)."""
