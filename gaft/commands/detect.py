@@ -82,6 +82,8 @@ def run(cfg) -> int:
         from gaft.deploy.detector import HazardDetector
 
         detector = HazardDetector.load(cfg.detector, device=cfg.device)
+        for warning in (getattr(detector, "record", None) or {}).get("provenance", {}).get("warnings", []):
+            print(f"gaft detect: warning: {warning}", file=sys.stderr)  # once, before the frames
         summary = detect(detector, source, cfg.out, config, describe_detector=_describe(detector, cfg))
     finally:
         source.close()

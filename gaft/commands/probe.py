@@ -90,6 +90,8 @@ def run_fit(cfg) -> int:
     print(f"  {describe_threshold_rule(fitted.threshold_rule)}")
     if fitted.threshold_rule.get("warning"):
         print(f"  warning: {fitted.threshold_rule['warning']}", file=sys.stderr)
+    if e.get("degenerate"):
+        print(f"  warning: {e['degenerate']}", file=sys.stderr)
     for part in e["per_held_out"]:
         print(f"    {part['held_out']}: recall {part['recall']:.4f} of {part['positives']} positives, "
               f"{part['fp']} of {part['normals']} normals above the threshold")

@@ -171,6 +171,24 @@ def _choose(held: np.ndarray, labels: np.ndarray, sequence: np.ndarray, threshol
     return fbeta_rule(held, labels, beta), {"beta": float(beta)}
 
 
+def degenerate_probe(f2: float, prevalence: float, beta: float) -> dict[str, Any]:
+    """``always_hazard_f2`` of the held-out rows and, when the probe's F2 is no better, a ``degenerate`` warning.
+
+    A probe whose held-out F2 does not beat an alarm on every frame carries nothing its backbone's features
+    give about unseen hazard types (docs/method.md §15): the probe fit says so, the bundle records it, detect
+    prints it.
+    """
+    from gaft.evaluation.metrics import always_positive_fbeta
+
+    always = float(always_positive_fbeta(prevalence, beta)) if prevalence > 0 else 0.0
+    out: dict[str, Any] = {"always_hazard_f2": always}
+    if not f2 > always:
+        out["degenerate"] = (f"the deployable probe is no better than always-hazard on held-out scenarios: F{beta:g} "
+                             f"{f2:.4f} against {always:.4f} for an alarm on every frame; its alarms say little "
+                             "about hazard types it was not fitted on")
+    return out
+
+
 def fit_deployable_probe(
     table: FeatureTable, config: ProtocolConfig | None = None, threshold_by: str = DEFAULT_RULE,
     false_alarms_per_1k: float | None = None, alarm: str | tuple[int, int] = "1/1",
@@ -223,6 +241,7 @@ def fit_deployable_probe(
     train_scores = final.scores(table.features[orig]).cpu().numpy().astype(np.float64)
     estimate["train_f2"] = measured(train_scores, table.label[orig], np.full(len(orig), ""), threshold,
                                     cfg.beta)["f2"]
+    estimate.update(degenerate_probe(float(estimate["f2"]), float(labels.mean()) if len(labels) else 0.0, cfg.beta))
     rule = {"rule": threshold_by, "scores": "loso held-out probes" if threshold_by == "loso" else
             "grouped out-of-fold scores (cv)", "target": {**target, "alarm": f"{k_n[0]}/{k_n[1]}"},
             "measured": {k: at_cut[k] for k in ("f2", "recall", "precision", "normal_alarm_rate", "event_recall",
