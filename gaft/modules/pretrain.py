@@ -44,24 +44,28 @@ class PretrainSettingsError(UserError, ValueError):
 
 def augment(images: Tensor, targets: Tensor, masks: Tensor, generator: torch.Generator, flip: bool,
             jitter: float) -> tuple[Tensor, Tensor, Tensor]:
-    """uint8 images [B, S, S, 3] → float [B, 3, S, S] in [0, 1], flipped and jittered per image; targets follow."""
-    x = images.permute(0, 3, 1, 2).float() / 255.0
+    """uint8 images [B, S, S, 3] → float [B, 3, S, S] in [0, 1], flipped and jittered per image; targets follow.
+
+    Brightness b and contrast c are one affine map per image, x·b·c + mean(x)·b·(1 − c) (contrast about the
+    brightened image's mean), then saturation about the grey value; flips happen on the uint8 image.
+    """
+    x = images.permute(0, 3, 1, 2)
     B = x.shape[0]
     if flip:
-        mirror = torch.rand(B, generator=generator) < 0.5
-        x = torch.where(mirror[:, None, None, None], x.flip(-1), x)
+        mirror = (torch.rand(B, generator=generator) < 0.5)[:, None, None, None]
+        x = torch.where(mirror, x.flip(-1), x)
         flipped = targets.flip(-1)
         flipped[:, 1] = -flipped[:, 1]  # the normal's x component
-        targets = torch.where(mirror[:, None, None, None], flipped, targets)
-        masks = torch.where(mirror[:, None, None, None], masks.flip(-1), masks)
+        targets = torch.where(mirror, flipped, targets)
+        masks = torch.where(mirror, masks.flip(-1), masks)
+    x = x.float().div_(255.0)
     if jitter > 0:
-        factors = 1.0 + jitter * (2.0 * torch.rand(B, 3, generator=generator) - 1.0)  # brightness, contrast, saturation
-        x = x * factors[:, 0, None, None, None]
+        f = 1.0 + jitter * (2.0 * torch.rand(B, 3, generator=generator) - 1.0)  # brightness, contrast, saturation
+        b, c, sat = (f[:, k, None, None, None] for k in range(3))
         mean = x.mean(dim=(1, 2, 3), keepdim=True)
-        x = (x - mean) * factors[:, 1, None, None, None] + mean
+        x = x.mul_(b * c).add_(mean * b * (1.0 - c))
         grey = x.mean(dim=1, keepdim=True)
-        x = (x - grey) * factors[:, 2, None, None, None] + grey
-        x = x.clamp(0.0, 1.0)
+        x = x.sub_(grey).mul_(sat).add_(grey).clamp_(0.0, 1.0)
     return x, targets, masks
 
 
