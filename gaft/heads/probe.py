@@ -24,7 +24,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
-from torch import nn
+from torch import Tensor, nn
 
 from gaft.heads.focal import focal_loss
 
@@ -195,19 +195,9 @@ def fit_probes(
     """
     dtype = config.torch_dtype
     device = torch.device(device or "cpu")
-    X64 = torch.as_tensor(np.asarray(X) if not isinstance(X, torch.Tensor) else X, dtype=torch.float64).to(device)
-    if X64.ndim != 2:
-        raise ValueError(f"X must be [N, D], got {tuple(X64.shape)}")
+    X64, yb, W, group = _batch_inputs(X, y, train_mask, groups, device)
     n, d = X64.shape
-    yb = torch.as_tensor(np.asarray(y) if not isinstance(y, torch.Tensor) else y).to(device=device, dtype=torch.bool)
-    if yb.shape != (n,):
-        raise ValueError(f"y must be [N] = [{n}], got {tuple(yb.shape)}")
-    W = _as_mask(train_mask, n).to(device)  # [M, N] float64
     m_total = W.shape[0]
-    group = torch.zeros(m_total, dtype=torch.long) if groups is None else torch.as_tensor(np.asarray(groups))
-    group = group.to(device)
-    if group.shape != (m_total,):
-        raise ValueError(f"groups must be [M] = [{m_total}], got {tuple(group.shape)}")
 
     # Statistics in float64 on globally centred features: the one-pass variance E[x²] − μ² is then
     # accurate, and it is one [M, N] × [N, D] product instead of M passes.
@@ -224,21 +214,7 @@ def fit_probes(
     order = torch.argsort(group, stable=True)
     sorted_group = group[order]
     bounds = torch.unique_consecutive(sorted_group, return_counts=True)[1].cumsum(0).tolist()
-    sign = torch.where(yb, 1.0, -1.0).to(torch.float64)  # [N]: u = s·z
-    alpha_t = torch.where(yb, config.alpha, 1.0 - config.alpha).to(torch.float64)  # [N]
-    # Per group, rows carry their sign s (u = s·z) and a trailing column s, so that one product gives the
-    # signed logits u = [s·x, s]·[w/σ; c] and one product gives both Σ (∂L/∂z) x and Σ ∂L/∂z.
-    blocks = []  # per group: (slice of sorted probes, [s·X, s] [n_g, D+1], coef [n_g, M_g])
-    start = 0
-    for stop in bounds:
-        probes = order[start:stop]
-        Wg = W[probes]  # [M_g, N]
-        rows = torch.nonzero(Wg.sum(0) > 0).flatten()
-        signed = torch.cat([Xc64[rows] * sign[rows, None], sign[rows, None]], 1).to(dtype)
-        # coef: −α_t · mask / Σw (the minus undoes the sign of q − γ p log p below)
-        coef = -(Wg[:, rows] / count[probes]).T * alpha_t[rows, None]  # [n_g, M_g]
-        blocks.append((slice(start, stop), signed, coef.to(dtype)))
-        start = stop
+    blocks = _group_blocks(Xc64, yb, W, count, order, bounds, config.alpha, dtype)
     mu_c, std, inv_std = mu_c[order], std[order], inv_std[order]
 
     gamma = config.gamma
@@ -267,6 +243,48 @@ def fit_probes(
     unsort = torch.argsort(order)
     mean = (mu_c.to(torch.float64) + center).to(dtype)
     return ProbeBatch(mean=mean[unsort], std=std[unsort], weight=weight[unsort], bias=bias[unsort])
+
+
+def _batch_inputs(X: ArrayLike, y: ArrayLike, train_mask: ArrayLike, groups: ArrayLike | None,
+                  device: torch.device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The inputs of :func:`fit_probes` checked, on ``device``: X [N, D] float64, y [N] bool, W [M, N], groups [M]."""
+    X64 = torch.as_tensor(np.asarray(X) if not isinstance(X, torch.Tensor) else X, dtype=torch.float64).to(device)
+    if X64.ndim != 2:
+        raise ValueError(f"X must be [N, D], got {tuple(X64.shape)}")
+    n = X64.shape[0]
+    yb = torch.as_tensor(np.asarray(y) if not isinstance(y, torch.Tensor) else y).to(device=device, dtype=torch.bool)
+    if yb.shape != (n,):
+        raise ValueError(f"y must be [N] = [{n}], got {tuple(yb.shape)}")
+    W = _as_mask(train_mask, n).to(device)  # [M, N] float64
+    m_total = W.shape[0]
+    group = torch.zeros(m_total, dtype=torch.long) if groups is None else torch.as_tensor(np.asarray(groups))
+    group = group.to(device)
+    if group.shape != (m_total,):
+        raise ValueError(f"groups must be [M] = [{m_total}], got {tuple(group.shape)}")
+    return X64, yb, W, group
+
+
+def _group_blocks(Xc64: torch.Tensor, yb: torch.Tensor, W: torch.Tensor, count: torch.Tensor, order: torch.Tensor,
+                  bounds: list[int], alpha: float, dtype: torch.dtype) -> list[tuple[slice, Tensor, Tensor]]:
+    """Per group of probes: (slice of the sorted probes, [s·X, s] [n_g, D+1], coef [n_g, M_g]).
+
+    Rows carry their sign s (u = s·z) and a trailing column s, so that one product gives the signed logits
+    u = [s·x, s]·[w/σ; c] and one product gives both Σ (∂L/∂z) x and Σ ∂L/∂z.
+    """
+    sign = torch.where(yb, 1.0, -1.0).to(torch.float64)  # [N]: u = s·z
+    alpha_t = torch.where(yb, alpha, 1.0 - alpha).to(torch.float64)  # [N]
+    blocks = []
+    start = 0
+    for stop in bounds:
+        probes = order[start:stop]
+        Wg = W[probes]  # [M_g, N]
+        rows = torch.nonzero(Wg.sum(0) > 0).flatten()
+        signed = torch.cat([Xc64[rows] * sign[rows, None], sign[rows, None]], 1).to(dtype)
+        # coef: −α_t · mask / Σw (the minus undoes the sign of q − γ p log p in fit_probes)
+        coef = -(Wg[:, rows] / count[probes]).T * alpha_t[rows, None]  # [n_g, M_g]
+        blocks.append((slice(start, stop), signed, coef.to(dtype)))
+        start = stop
+    return blocks
 
 
 def _adamw_(

@@ -101,9 +101,43 @@ def report_markdown(
     evidence (``tables["stage1"]`` and ``stage1_figures``, (caption, file) pairs), notes and run directories.
     """
     infos = evaluations.entries()
-    f2 = run_and_method_stats(evaluations, "f2")[1]
     lines = ["# GAFT study report", ""]
     lines += comparability(backbones)
+    lines += _method_section(evaluations, refs, reference, draws, seed, protocol, backbones)
+    lines += ["## Table 1: LOSO hazard identification", "", tables["table1"], ""]
+    lines += ["## Table 2: within-scenario fit vs cross-scenario transfer", "", tables["table2"]]
+    lo, hi = paper.TABLE2_RANGES["predicted_positive_pct"]
+    zlo, zhi = paper.TABLE2_RANGES["zero_recall_pct"]
+    lines += [
+        f"The paper reports, over its supervised PEFT methods, predicted-positive rates of {lo}–{hi}% and "
+        f"zero recall in {zlo}–{zhi}% of evaluation folds.",
+        "",
+    ]
+    lines += ["## Table 3: pooling control and ablations", "", tables["table3"], ""]
+    lines += ["## Paired ΔF2", "", tables["paired"], ""]
+    if "events" in tables:
+        lines += _events_section(evaluations, tables["events"])
+    lines += ["## Figure 2", "", "![Figure 2: repeated-LOSO F2 and paired ΔF2](figure2.png)", ""]
+    lines.append(
+        "Left: a faint point is one repetition (mean over directions); a coloured circle and bar, one run's mean ± "
+        "SD over repetitions; a black square and bar, the mean ± SD of run means (diamond: a method without "
+        "runs, mean ± SD over its repetitions). Dashed: stratified random; dotted: always hazard. Right: paired "
+        f"ΔF2 of {entry_name(reference, backbones)} vs each method with {CI_LEVEL:.0%} intervals; hollow grey: the "
+        "paper's."
+    )
+    lines.append("")
+    if "stage1" in tables:
+        lines += stage1_text(tables["stage1"], stage1_figures)
+    lines += _notes_and_runs(infos, summary_notes, report_notes)
+    return "\n".join(lines)
+
+
+def _method_section(evaluations: Evaluations, refs: dict[str, float], reference: str, draws: int, seed: int,
+                    protocol: str, backbones: Mapping[str, str] | None) -> list[str]:
+    """What the numbers are: the runs, the protocol, the statistics, the trivial references, the sizes."""
+    infos = evaluations.entries()
+    f2 = run_and_method_stats(evaluations, "f2")[1]
+    lines: list[str] = []
     lines.append(
         f"Built from {len(evaluations.runs)} run directories ({len(evaluations)} evaluations). Protocol: {protocol}."
     )
@@ -130,44 +164,32 @@ def report_markdown(
         + "."
     )
     lines.append("")
-    lines += ["## Table 1: LOSO hazard identification", "", tables["table1"], ""]
-    lines += ["## Table 2: within-scenario fit vs cross-scenario transfer", "", tables["table2"]]
-    lo, hi = paper.TABLE2_RANGES["predicted_positive_pct"]
-    zlo, zhi = paper.TABLE2_RANGES["zero_recall_pct"]
+    return lines
+
+
+def _events_section(evaluations: Evaluations, table: str) -> list[str]:
+    """The event-level table with what its columns mean."""
+    lines = ["## Event level: held-out failure sequences and false alarms", "", table]
+    has_events = any(
+        np.isfinite(evaluations.metrics[name]).any() for name in ("event_recall", "false_alarms_per_1k")
+        if name in evaluations.metrics
+    )
     lines += [
-        f"The paper reports, over its supervised PEFT methods, predicted-positive rates of {lo}–{hi}% and "
-        f"zero recall in {zlo}–{zhi}% of evaluation folds.",
+        "On each held-out test set, a failure sequence of the held-out scenario is detected when one of its "
+        "frames reaches the probe's threshold (1/1 alarm); lead is the frames from the first such frame to the "
+        "sequence's last pre-intervention frame; a false alarm is an alarm onset on the test normals, grouped "
+        "by sequence in frame order, per 1,000 test normal frames (definitions: "
+        "`gaft.evaluation.events`). Mean ± SD as in Table 1."
+        + ("" if has_events else " No run directory holds event-level values: their features had no "
+           "`sequence`, or their results.csv predates the event columns."),
         "",
     ]
-    lines += ["## Table 3: pooling control and ablations", "", tables["table3"], ""]
-    lines += ["## Paired ΔF2", "", tables["paired"], ""]
-    if "events" in tables:
-        lines += ["## Event level: held-out failure sequences and false alarms", "", tables["events"]]
-        has_events = any(
-            np.isfinite(evaluations.metrics[name]).any() for name in ("event_recall", "false_alarms_per_1k")
-            if name in evaluations.metrics
-        )
-        lines += [
-            "On each held-out test set, a failure sequence of the held-out scenario is detected when one of its "
-            "frames reaches the probe's threshold (1/1 alarm); lead is the frames from the first such frame to the "
-            "sequence's last pre-intervention frame; a false alarm is an alarm onset on the test normals, grouped "
-            "by sequence in frame order, per 1,000 test normal frames (definitions: "
-            "`gaft.evaluation.events`). Mean ± SD as in Table 1."
-            + ("" if has_events else " No run directory holds event-level values: their features had no "
-               "`sequence`, or their results.csv predates the event columns."),
-            "",
-        ]
-    lines += ["## Figure 2", "", "![Figure 2: repeated-LOSO F2 and paired ΔF2](figure2.png)", ""]
-    lines.append(
-        "Left: a faint point is one repetition (mean over directions); a coloured circle and bar, one run's mean ± "
-        "SD over repetitions; a black square and bar, the mean ± SD of run means (diamond: a method without "
-        "runs, mean ± SD over its repetitions). Dashed: stratified random; dotted: always hazard. Right: paired "
-        f"ΔF2 of {entry_name(reference, backbones)} vs each method with {CI_LEVEL:.0%} intervals; hollow grey: the "
-        "paper's."
-    )
-    lines.append("")
-    if "stage1" in tables:
-        lines += stage1_text(tables["stage1"], stage1_figures)
+    return lines
+
+
+def _notes_and_runs(infos, summary_notes: list[str], report_notes: list[str]) -> list[str]:
+    """The notes of the summaries and of the report, then every run directory by entry."""
+    lines: list[str] = []
     if summary_notes or report_notes:
         lines += ["## Notes", ""]
         lines += [f"- {n}" for n in summary_notes]
@@ -178,4 +200,4 @@ def report_markdown(
         (f"`{i.label}`", "—" if i.run == NO_RUN else str(i.run), f"`{i.path}`") for label in infos for i in infos[label]
     ]
     lines.append(markdown_table(("Entry", "Run", "Directory"), body))
-    return "\n".join(lines)
+    return lines
