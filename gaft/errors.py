@@ -76,7 +76,7 @@ def _chain(error: BaseException) -> list[BaseException]:
 
 def _from_parser(error: BaseException) -> bool:
     """Raised by jsonargparse itself (its error type, or its code at the top of the traceback)."""
-    if type(error).__module__.startswith("jsonargparse"):
+    if type(error).__module__.startswith("jsonargparse") or type(error).__name__ == "ArgumentError":
         return True
     tb = error.__traceback__
     while tb is not None and tb.tb_next is not None:
@@ -89,8 +89,12 @@ def _parse_message(message: str) -> tuple[str, str]:
     ``Parser key "…"`` lines that enclose it (by indentation)."""
     keys: list[tuple[int, str]] = []  # (indent, key) of the enclosing Parser key lines
     best: tuple[int, str, list[str]] | None = None
+    given = ""  # the refused value, where the dump shows it short ("Given value: abc", not a Namespace)
     for line in message.splitlines():
         text, indent = line.strip(), len(line) - len(line.lstrip())
+        value = text.removeprefix("Given value: ") if text.startswith("Given value: ") else ""
+        if value and len(value) <= 80 and not value.startswith(("Namespace(", "{", "[", "NestedArg(")):
+            given = value
         if not text or text.startswith(_SCAFFOLD) or text.lstrip("- ").startswith("Problem with given class_path"):
             continue
         while keys and keys[-1][0] >= indent:
@@ -105,7 +109,8 @@ def _parse_message(message: str) -> tuple[str, str]:
             best = (indent, text.lstrip("- ").strip(), [k for _, k in keys])
     if best is None:
         return "", message.strip().splitlines()[0] if message.strip() else "invalid config"
-    return ".".join(best[2]), best[1]
+    reason = best[1] if not given or "got" in best[1].lower() else f"{best[1].rstrip('.')}, got {given}"
+    return ".".join(best[2]), reason
 
 
 def _owner_key(inner: BaseException, reason: str, config: dict) -> str:

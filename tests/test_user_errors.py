@@ -324,3 +324,23 @@ def test_a_report_names_what_it_cannot_use_and_loso_refuses_integer_features(bat
     located_line(batch["report: unknown reference"], "report", "'ghost_method'", "frozen_rollout, sup_lora_qkv")
     located_line(batch["report: unfinished run folder"], "report", "unfinished", "results.csv missing")
     located_line(batch["loso: int64 features"], "loso", "int.npz", "int64")
+
+
+def test_the_innermost_reason_and_its_key_are_read_from_a_parser_dump():
+    """In process: what gaft.errors.config_error reads from jsonargparse's nested messages."""
+    from jsonargparse import ArgumentError
+
+    from gaft.errors import config_error
+
+    dump = ('Parser key "model":\n  Does not validate against any of the Union subtypes\n  Subtypes: [A, NoneType]\n'
+            "  Errors:\n    - Problem with given class_path 'gaft.modules.stage1.GeoAnchoredAdaptation':\n"
+            '        Parser key "lr":\n          Expected a <class \'float\'>. Got value: abc\n'
+            "    - Expected a <class 'NoneType'>\n  Given value type: <class 'NestedArg'>\n"
+            "  Given value: NestedArg(key='lr', val='abc')")
+    assert str(config_error(ArgumentError(None, dump))) == "model.lr: Expected a <class 'float'>. Got value: abc"
+    union = ("Does not validate against any of the Union subtypes\nSubtypes: [int, NoneType]\nErrors:\n"
+             "  - Expected a <class 'int'>\n  - Expected a <class 'NoneType'>\nGiven value type: <class 'str'>\n"
+             "Given value: abc")
+    assert str(config_error(ArgumentError(None, f'Parser key "trainer.max_epochs":\n  {union}'))) == \
+        "trainer.max_epochs: Expected a <class 'int'>, got abc"
+    assert config_error(ValueError("not from a parser")) is None  # only the parser's errors are rewritten

@@ -152,7 +152,9 @@ def test_a_fit_in_which_every_prior_failed_exits_with_the_reasons_and_writes_no_
     runs = tmp_path / "runs"
     assert main([*_fit_args(root, runs, "none"), "--trainer.max_epochs", "1"]) == 2
     err = capsys.readouterr().err
-    assert "every training frame was left out of L_geo (reasons: no_valid_depth: 4)" in err
+    # the reason's first frame is named by its manifest line
+    assert "every training frame was left out of L_geo (reasons: no_valid_depth: 4 (first: " in err
+    assert "manifest.csv, line " in err
     assert "gaft data check" in err and "Traceback" not in err
     assert not list(runs.rglob("*.adapter.safetensors"))
 
