@@ -27,11 +27,16 @@ from typing import Any
 import lightning.pytorch as pl
 
 from gaft.backbone import BackboneConfig
+from gaft.errors import UserError
 from gaft.evaluation.cache import FeatureCache, cache_key
 from gaft.evaluation.features import FeatureTable, save_features
 from gaft.evaluation.protocol import ProtocolConfig, check_folder, run_protocol
 from gaft.io import file_sha256
 from gaft.modules.extractor import DEFAULT_POOLING, HazardFeatureExtractor, check_poolings
+
+
+class Stage2ConfigError(UserError, TypeError):
+    """A Stage 2 run of a model that carries no run settings (a config naming the extractor class itself)."""
 
 
 @dataclass
@@ -162,8 +167,9 @@ class Stage2Runner:
                  out_dir: str | Path | None = None) -> None:
         settings = settings if settings is not None else getattr(model, "evaluation", None)
         if settings is None:
-            raise TypeError("a Stage 2 run needs its settings: build the extractor with "
-                            "gaft.pipelines.hazard.hazard_evaluation or pass settings=")
+            raise Stage2ConfigError("model.class_path: a Stage 2 evaluation names "
+                                    "gaft.pipelines.hazard.hazard_evaluation (which takes method, out_dir, protocol, "
+                                    "... beside the extractor's arguments), not the extractor class itself")
         self.model, self.trainer, self.settings = model, trainer, settings
         self.out_dir, self.cache_dir = settings.folders(model.primary_pooling)
         if out_dir is not None:

@@ -142,3 +142,18 @@ def test_bad_settings_are_refused(hazard_root, tmp_path):
     dm = HazardDataModule(str(hazard_root), variants=0, size=56)
     with pytest.raises(ValueError, match="data.size 56 differs from model.backbone.img_size 42"):
         extract_features(_trainer(), model, dm)
+
+
+def test_a_run_of_the_bare_extractor_names_the_entry_point(tmp_path):
+    """The settings of a run are the runner's: the extractor class alone is refused with a user error."""
+    from gaft.errors import UserError
+    from gaft.pipelines.hazard import Stage2Runner
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RandomInitWarning)
+        bare = HazardFeatureExtractor(backbone=BackboneConfig(name="tiny", img_size=SIZE))
+    with pytest.raises(UserError, match="gaft.pipelines.hazard.hazard_evaluation"):
+        Stage2Runner(bare, _trainer())
+    runner = Stage2Runner(_extractor(tmp_path, pooling=["cls", "mean"], out_dir=str(tmp_path / "{method}_{pooling}")),
+                          _trainer())
+    assert runner.out_dir == tmp_path / "frozen_test_cls" and runner.cache_dir == f"{tmp_path}/frozen_test_cls/cache"
