@@ -82,9 +82,9 @@ def read_record(out_dir: str | os.PathLike) -> dict | None:
     try:
         record = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{path} is not a readable prior record: {exc}") from exc
+        raise PriorRecordError(f"{path} is not a readable prior record: {exc}") from exc
     if not isinstance(record, dict):
-        raise ValueError(f"{path} is not a prior record: expected a JSON object with format, prior, preprocess")
+        raise PriorRecordError(f"{path} is not a prior record: expected a JSON object with format, prior, preprocess")
     return record
 
 
@@ -100,10 +100,7 @@ def record_mismatch(out_dir: str | os.PathLike, wanted: dict, recorded_as: str =
     from gaft.records import differences
 
     path = Path(out_dir) / PRIOR_JSON
-    try:
-        record = read_record(out_dir)
-    except ValueError as exc:
-        raise PriorRecordError(str(exc)) from exc
+    record = read_record(out_dir)
     if record is None:
         return None, None
     stale = old_format_message(path, record)
@@ -155,7 +152,7 @@ def read_prior(out_dir: str | os.PathLike, frame_id: str, size: int | None = Non
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
         raise PriorFileError(f"prior file {path} is not readable: {exc}") from exc
     if prior.shape != valid.shape or prior.ndim != 2 or (size is not None and prior.shape != (size, size)):
-        raise ValueError(f"prior file {path}: expected prior and valid of shape {(size, size)}, got "
+        raise PriorFileError(f"prior file {path}: expected prior and valid of shape {(size, size)}, got "
                          f"{prior.shape} and {valid.shape}")
     return prior.astype(np.float32, copy=False), valid.astype(np.float32, copy=False)
 

@@ -77,7 +77,7 @@ def build_report(
     if isinstance(run_dirs, str | Path):
         run_dirs = [run_dirs]
     if draws < 1:
-        raise ValueError(f"draws must be at least 1, got {draws}")
+        raise ReportError(f"draws must be at least 1, got {draws}")
     out = Path(out_dir)
     report_notes: list[str] = incomplete_runs(run_dirs)  # a folder given that holds no finished run is refused
     evaluations = load_runs(run_dirs)  # a Stage 1 folder among them holds no run directory and adds none
