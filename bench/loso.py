@@ -41,7 +41,8 @@ def main() -> None:
     args = parser.parse_args()
     counts = None
     if args.smoke:
-        args.repetitions, args.chunk, args.oracle_repetitions, args.dim = 2, 2, 1, 8
+        # one thread: in the test suite other work shares the cores, and two spinning threads wait on each other
+        args.repetitions, args.chunk, args.oracle_repetitions, args.dim, args.threads = 2, 2, 1, 8, 1
         counts = {"log": 6, "protrusion": 6}
     torch.set_num_threads(args.threads)
     sizes = {"positives": counts, "normals": 40, "variants": 2} if counts else {}

@@ -9,7 +9,7 @@ folder with the sequential launcher, then with N steps at once (each child gets 
 its own GPU), checks that both left the same ``results.csv`` and adapter files under the reproducibility
 contract (:mod:`gaft.reproducibility`: a child with another thread count sums floats in another order, so
 the files agree within its tolerance, not byte for byte), prints the largest difference, the two wall
-times, then the speed-up. ``--smoke``: frozen and GAFT QKV only, 1 repetition (CI).
+times, then the speed-up. ``--smoke``: the frozen evaluation only, 1 repetition (CI).
 
 The speed-up stays below N: the steps differ in length and a probe waits for its fit, so the last probe
 may run alone; each child still pays its own start (Lightning's setup, reading the data); N children
@@ -67,7 +67,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--parallel", type=int, default=2, help="steps at once (default: 2)")
     parser.add_argument("--seeds", type=int, default=1, help="Stage 1 seeds (default: 1: 6 steps)")
-    parser.add_argument("--smoke", action="store_true", help="frozen and GAFT QKV, 1 repetition: seconds (CI)")
+    parser.add_argument("--smoke", action="store_true", help="the frozen evaluation, 1 repetition: seconds (CI)")
     args = parser.parse_args()
 
     from rich.console import Console
@@ -93,8 +93,8 @@ def main() -> None:
             out = work / mode.strip("-").replace(" ", "")
             study = load_study(REPO / "configs/study/demo.yaml",
                                tiny_overrides(out, root, args.seeds, 1 if args.smoke else 2))
-            if args.smoke:
-                study = select_methods(study, ["frozen_rollout", "gaft_qkv"])
+            if args.smoke:  # one Stage 2 step per mode; the launcher tests run the fits
+                study = select_methods(study, ["frozen_rollout"])
             launcher = None if mode == "sequential" else LocalPool(args.parallel)
             start = time.perf_counter()
             outcome = run_study(study, launcher=launcher, report=False, console=Console(quiet=True))

@@ -29,3 +29,37 @@ def plain_argv():
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(sys, "argv", ["gaft"])
         yield
+
+
+# End-to-end tests (marker "e2e"): they run whole commands, fits, studies or other interpreters, and take most of
+# the suite's time; `make test-fast` leaves them out. Whole modules by path, single tests by node id; a test
+# may also carry @pytest.mark.e2e itself.
+E2E_MODULES = (
+    "test_bench_smoke.py", "test_packaging.py", "test_user_errors.py",
+    "modules/test_resume.py", "pipelines/test_stage1_cli.py", "pipelines/test_golden.py",
+    "pipelines/test_ablations.py", "pipelines/test_gaft_test.py", "deploy/test_detect_user_errors.py",
+    "deploy/test_detect_bag.py", "deploy/test_detect_clips.py", "deploy/test_export_gate.py",
+)
+E2E_TESTS = (
+    "pipelines/test_study.py::test_interrupted_study_resumes_without_redoing_finished_steps",
+    "pipelines/test_study_launchers.py::test_parallel_two_gives_the_sequential_files",
+    "pipelines/test_study_launchers.py::test_submitit_local_executor",
+    "pipelines/test_supervised.py::test_every_baseline_runs_end_to_end",
+    "pipelines/test_supervised.py::test_planted_shortcut",
+    "pipelines/test_supervised.py::test_single_training_per_direction",
+    "deploy/test_deploy.py::test_loading_a_bundle_imports_neither_lightning",
+    "deploy/test_detect.py::test_gaft_detect_with_a_real_bundle",
+    "deploy/test_detect.py::test_detect_on_the_synthetic_hazard_set",
+    "modules/test_stage1.py::test_resume_from_last_ckpt_matches",
+    "modules/test_stage1_evidence.py::test_the_callback_writes_the_evidence",
+    "evaluation/test_report.py::test_report_is_reproducible",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    tests = Path(__file__).resolve().parent
+    for item in items:
+        node = item.nodeid.split("tests/", 1)[-1]
+        module = Path(str(item.fspath)).resolve().relative_to(tests).as_posix()
+        if module in E2E_MODULES or any(node.startswith(prefix) for prefix in E2E_TESTS):
+            item.add_marker(pytest.mark.e2e)

@@ -182,7 +182,6 @@ def test_schedule_holds_back_only_what_depends_on_a_failed_step(tmp_path):
 
 
 @pytest.mark.e2e
-@pytest.mark.numerics
 def test_parallel_two_gives_the_sequential_files(root, sequential, tmp_path):
     out = tmp_path / "study"
     file = _write(tmp_path / "tiny.yaml", _tiny(out, root))
@@ -195,7 +194,6 @@ def test_parallel_two_gives_the_sequential_files(root, sequential, tmp_path):
 
 
 @pytest.mark.e2e
-@pytest.mark.numerics
 def test_submitit_local_executor_keeps_the_order_and_resubmits_only_the_failed_step(root, sequential, tmp_path,
                                                                                     capsys):
     pytest.importorskip("submitit", reason="the optional extra 'cluster' (submitit) is not installed")
