@@ -68,6 +68,8 @@ def kind_of(chain: list[Path]) -> str:
         return SUBCOMMANDS[model["class_path"]]
     if {"method", "adapter", "data"} <= set(merged):
         return "supervised"
+    if {"objective", "backbone", "data"} <= set(merged):
+        return "pretrain"
     raise AssertionError(f"{chain[-1]}: neither a LightningCLI config (model.class_path) nor a gaft supervised "
                          "config (method, adapter, data); teach tests/test_configs.py how to run it")
 
@@ -112,7 +114,20 @@ def _lightning(chain: list[Path], kind: str, tiny: Path, adapter: Path):
 def test_every_config_instantiates_with_the_tiny_backbone(path, tiny, tiny_adapter):
     chain = stack_of(path)
     kind = kind_of(chain)
-    if kind == "supervised":
+    if kind == "pretrain":  # gaft pretrain: its parser, and the module built from what it parsed
+        import inspect
+
+        from gaft.commands import build_parser, discover
+        from gaft.modules.pretrain import BackbonePretraining
+
+        configs = [arg for file in chain for arg in ("--config", str(file))]
+        parser = build_parser("pretrain", discover()["pretrain"])
+        cfg = parser.instantiate_classes(parser.parse_args([*configs, "--backbone.name", "tiny",
+                                                            "--data.root", str(tiny / "traversal")]))
+        names = [n for n in inspect.signature(BackbonePretraining).parameters if n != "self"]
+        assert BackbonePretraining(**{n: cfg[n] for n in names}).backbone.embed_dim == 32
+        assert cfg.data.root == str(tiny / "traversal") and cfg.data.size == cfg.backbone.img_size
+    elif kind == "supervised":
         configs = [arg for file in chain for arg in ("--config", str(file))]
         baseline = instantiate([*configs, "--data.root", str(tiny / "hazard"), "--backbone.name", "tiny",
                                 "--backbone.weights", "null"])

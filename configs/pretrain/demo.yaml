@@ -7,7 +7,7 @@
 #   gaft pretrain --config configs/pretrain/demo.yaml
 #   tensorboard --logdir runs/pretrain/demo/tensorboard
 out: runs/pretrain/demo
-max_steps: 300
+max_steps: 100
 seed: 0
 val_every_n_steps: 100
 accelerator: cpu

@@ -43,11 +43,12 @@ class PretrainSettingsError(UserError, ValueError):
 
 
 def augment(images: Tensor, targets: Tensor, masks: Tensor, generator: torch.Generator, flip: bool,
-            jitter: float) -> tuple[Tensor, Tensor, Tensor]:
+            jitter: float, tint: float = 0.0) -> tuple[Tensor, Tensor, Tensor]:
     """uint8 images [B, S, S, 3] → float [B, 3, S, S] in [0, 1], flipped and jittered per image; targets follow.
 
     Brightness b and contrast c are one affine map per image, x·b·c + mean(x)·b·(1 − c) (contrast about the
-    brightened image's mean), then saturation about the grey value; flips happen on the uint8 image.
+    brightened image's mean), then saturation about the grey value; ``tint`` scales each colour channel by
+    its own factor (a recording session's white balance); flips happen on the uint8 image.
     """
     x = images.permute(0, 3, 1, 2)
     B = x.shape[0]
@@ -66,6 +67,9 @@ def augment(images: Tensor, targets: Tensor, masks: Tensor, generator: torch.Gen
         x = x.mul_(b * c).add_(mean * b * (1.0 - c))
         grey = x.mean(dim=1, keepdim=True)
         x = x.sub_(grey).mul_(sat).add_(grey).clamp_(0.0, 1.0)
+    if tint > 0:
+        gains = 1.0 + tint * (2.0 * torch.rand(B, 3, generator=generator) - 1.0)  # [B, 3]
+        x = x.mul_(gains[:, :, None, None]).clamp_(0.0, 1.0)
     return x, targets, masks
 
 
@@ -86,7 +90,8 @@ class BackbonePretraining(pl.LightningModule):
         teacher_name: the teacher's preset (``dinov2_vits14``, ...).
         distill_weight: weight of the distillation loss.
         lr, weight_decay, betas: AdamW; warmup_frac, min_lr_frac: the warm-up and cosine schedule.
-        flip, jitter: augmentation (``jitter``: ± fraction of brightness, contrast and saturation).
+        flip, jitter, tint: augmentation (``jitter``: ± fraction of brightness, contrast and saturation;
+            ``tint``: ± fraction of each colour channel's gain).
         preview_every_n_steps, preview_frames: the TensorBoard prediction grid (0: none).
     """
 
@@ -94,7 +99,7 @@ class BackbonePretraining(pl.LightningModule):
                  "geometry", teacher: str | None = None, teacher_name: str = "dinov2_vits14",
                  distill_weight: float = 1.0, lr: float = 1.0e-3, weight_decay: float = 0.05,
                  betas: tuple[float, float] = (0.9, 0.999), warmup_frac: float = 0.05, min_lr_frac: float = 0.05,
-                 flip: bool = True, jitter: float = 0.2, preview_every_n_steps: int = 100,
+                 flip: bool = True, jitter: float = 0.2, tint: float = 0.0, preview_every_n_steps: int = 100,
                  preview_frames: int = 4) -> None:
         super().__init__()
         if objective not in OBJECTIVES:
@@ -105,7 +110,7 @@ class BackbonePretraining(pl.LightningModule):
         self.objective, self.teacher_path, self.teacher_name = objective, teacher, teacher_name
         self.distill_weight, self.lr, self.weight_decay = float(distill_weight), float(lr), float(weight_decay)
         self.betas, self.warmup_frac, self.min_lr_frac = tuple(betas), float(warmup_frac), float(min_lr_frac)
-        self.flip, self.jitter = bool(flip), float(jitter)
+        self.flip, self.jitter, self.tint = bool(flip), float(jitter), float(tint)
         self.preview_every_n_steps, self.preview_frames = int(preview_every_n_steps), int(preview_frames)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RandomInitWarning)  # a student starts random by design
@@ -147,7 +152,8 @@ class BackbonePretraining(pl.LightningModule):
 
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> Tensor:
         generator = torch.Generator().manual_seed(int(self.global_step))
-        x, targets, masks = augment(batch["image"], batch["targets"], batch["masks"], generator, self.flip, self.jitter)
+        x, targets, masks = augment(batch["image"], batch["targets"], batch["masks"], generator, self.flip, self.jitter,
+                                    self.tint)
         terms = self.losses(x.to(self.device), targets, masks)
         if not torch.isfinite(terms["loss"]):
             raise FloatingPointError(f"pretraining loss is {terms['loss'].item()} at step {self.global_step}")

@@ -42,7 +42,8 @@ def settings_record(model, data, seed: int) -> dict[str, Any]:
     return {"backbone": asdict(m.backbone_config), "objective": m.objective, "teacher": m.teacher_record(),
             "distill_weight": m.distill_weight, "lr": m.lr, "weight_decay": m.weight_decay, "betas": list(m.betas),
             "warmup_frac": m.warmup_frac, "min_lr_frac": m.min_lr_frac, "flip": m.flip, "jitter": m.jitter,
-            "data": data.record(), "seed": int(seed)}
+            "data": data.record(), "seed": int(seed),
+            **({"tint": m.tint} if m.tint else {})}  # recorded when set, so records made before it still match
 
 
 def _check_folder(out: Path, record: dict[str, Any], max_steps: int) -> str:

@@ -64,17 +64,20 @@ def _statuses(outcome) -> dict[str, str]:
 
 def test_study_files_of_the_repository_parse_and_plan():
     demo = load_study(REPO / "configs/study/demo.yaml")
-    assert demo.seeds == (0, 1, 2) and demo.repetitions == 10 and demo.backbone_name == "tiny"
-    assert [m.name for m in demo.methods] == ["frozen_rollout", "sup_lora_qkv", "gaft_qkv", "gaft_qkv_mlp"]
+    assert demo.seeds == (0, 1, 2) and demo.repetitions == 10 and demo.backbone_name == "compact_xs14"
+    assert demo.backbone_weights == "runs/pretrain/demo/backbone.safetensors"  # the stand-in of gaft pretrain
+    assert [m.name for m in demo.methods] == ["frozen_rollout", "frozen_mean", "frozen_cls", "sup_lora_qkv",
+                                              "gaft_qkv", "gaft_qkv_mlp"]
     steps = plan_study(demo)
-    # frozen once; per seed: one supervised step, two GAFT entries of two steps each
-    assert len(steps) == 1 + 3 * (1 + 2 + 2)
+    # three frozen poolings once; per seed: one supervised step, two GAFT entries of two steps each
+    assert len(steps) == 3 + 3 * (1 + 2 + 2)
     supervised = next(s for s in steps if s.id == "sup_lora_qkv/run2")
     assert (supervised.command, supervised.configs) == ("supervised", ("configs/baselines/demo_sup_lora_qkv.yaml",))
     # the entry's overrides over the study's: the supervised step gets both, and the study's protocol
     assert supervised.values["retrain_every_repetition"] is False and supervised.values["trainer"]["max_epochs"] == 1
     assert supervised.values["protocol"] == {"repetitions": 10, "seed": 0, "folds": 5, "tensorboard": False}
-    assert supervised.values["seed"] == 2 and supervised.values["backbone"] == {"name": "tiny"}
+    assert supervised.values["seed"] == 2 and supervised.values["backbone"] == {
+        "name": "compact_xs14", "weights": "runs/pretrain/demo/backbone.safetensors", "img_size": 112}
     paper = load_study(REPO / "configs/study/paper.yaml", {"data.hazard": "H", "backbone.weights": "W.pth"})
     assert paper.seeds == tuple(range(10)) and paper.repetitions == 50
     names = {m.name for m in paper.methods}
