@@ -26,7 +26,7 @@ from pathlib import Path
 
 SYNTH_DIR = "synth/small"
 PRETRAIN_SYNTH_DIR = "synth/pretrain"
-PRETRAIN_SEED = 1  # the pretraining corpus's own seed (and its own scenes: docs/method.md §15)
+PRETRAIN_SEED = 1  # the pretraining corpus's own seed (and its own scenes: docs/method.md §16)
 PRETRAIN_CONFIG = "configs/pretrain/demo.yaml"
 STUDY_FILE = "configs/study/demo.yaml"
 STANDIN = "compact ViT pretrained by gaft on synthetic depth — a stand-in for DINOv2"
@@ -146,7 +146,7 @@ def _summary(console, study, outcome, deployed, wall: float, times: dict[str, fl
 
 def verdict(report: dict, reference: str = "gaft_qkv_mlp") -> list[str]:
     """What the report says about held-out hazard types, in words: GAFT against frozen, supervised PEFT and
-    always-hazard, with the paired 95 % intervals (docs/method.md §15: the demo states it, whichever way)."""
+    always-hazard, with the paired 95 % intervals (docs/method.md §16: the demo states it, whichever way)."""
     f2 = {row["method"]: row.get("f2_mean") for row in report.get("table1", [])}
     gaft, always = f2.get(reference), f2.get("always_hazard")
     if gaft is None:
@@ -160,7 +160,7 @@ def verdict(report: dict, reference: str = "gaft_qkv_mlp") -> list[str]:
                      f"({'GAFT better, interval above 0' if beats else 'not better: the interval reaches 0'})")
     if always is not None and not gaft > always:
         lines.append(f"  warning: {reference} is no better than an alarm on every frame on hazard types its probe "
-                     "was not fitted on: its probe transfers nothing to unseen hazard types (docs/method.md §15)")
+                     "was not fitted on: its probe transfers nothing to unseen hazard types (docs/method.md §16)")
     return lines
 
 

@@ -1,6 +1,6 @@
 # The demo's stand-in for DINOv2 (`make demo`): a compact ViT (compact_xs14: 96 wide, 4 blocks, 3 heads,
 # patch 14) pretrained by gaft on the geometry of the synthetic pretraining corpus: per-patch inverse
-# depth, surface normal and height above the RANSAC ground plane (docs/method.md §15). No hazard label,
+# depth, surface normal and height above the RANSAC ground plane (docs/method.md §16). No hazard label,
 # no frame of the benchmark (its own scenes: gaft synth --preset pretrain).
 #
 #   gaft synth --out synth/pretrain --preset pretrain --seed 1 --workers 2

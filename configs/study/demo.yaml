@@ -3,7 +3,7 @@
 #
 # The backbone is a compact ViT pretrained by gaft on synthetic depth: a stand-in for DINOv2 (whose weights
 # cannot be shipped): compact_xs14 (96 wide, 4 blocks, patch 14) trained by `gaft pretrain` on the geometry
-# of its own label-free corpus (configs/pretrain/demo.yaml, docs/method.md §15), at 112 px (8×8 patches).
+# of its own label-free corpus (configs/pretrain/demo.yaml, docs/method.md §16), at 112 px (8×8 patches).
 # Its numbers are the synthetic benchmark's, not DINOv2's or the paper's.
 #
 #   gaft synth --out synth/small --preset small --workers 2

@@ -32,7 +32,7 @@ _BUILTIN: dict[str, dict[str, Any]] = {
     # CPU-test size; LayerScale starts at 1 so that random blocks are far from the identity
     "tiny": _TINY,
     "tiny_reg": {**_TINY, "num_register_tokens": 4},
-    # compact sizes that `gaft pretrain` trains from scratch (docs/method.md §15): the demo's stand-in for
+    # compact sizes that `gaft pretrain` trains from scratch (docs/method.md §16): the demo's stand-in for
     # DINOv2 and a small backbone for an embedded robot computer
     "compact_xs14": {"patch_size": 14, "embed_dim": 96, "depth": 4, "num_heads": 3, "layerscale_init": 0.1},
     "compact_s14": {"patch_size": 14, "embed_dim": 192, "depth": 6, "num_heads": 3, "layerscale_init": 0.1},

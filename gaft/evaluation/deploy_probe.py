@@ -175,7 +175,7 @@ def degenerate_probe(f2: float, prevalence: float, beta: float) -> dict[str, Any
     """``always_hazard_f2`` of the held-out rows and, when the probe's F2 is no better, a ``degenerate`` warning.
 
     A probe whose held-out F2 does not beat an alarm on every frame carries nothing its backbone's features
-    give about unseen hazard types (docs/method.md §15): the probe fit says so, the bundle records it, detect
+    give about unseen hazard types (docs/method.md §16): the probe fit says so, the bundle records it, detect
     prints it.
     """
     from gaft.evaluation.metrics import always_positive_fbeta

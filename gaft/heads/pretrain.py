@@ -1,4 +1,4 @@
-"""Heads and losses of backbone pretraining (docs/method.md §15): geometry regression and distillation.
+"""Heads and losses of backbone pretraining (docs/method.md §16): geometry regression and distillation.
 
 Both heads are linear on the backbone's final-normed tokens and are dropped after training, so what
 the objective asks of the tokens must be *linearly* readable from them, as it is for the Stage 2 probe.

@@ -1,4 +1,4 @@
-"""Backbone pretraining without hazard labels (docs/method.md §15): a thin LightningModule over pure torch.
+"""Backbone pretraining without hazard labels (docs/method.md §16): a thin LightningModule over pure torch.
 
 The student is gaft's own :class:`gaft.backbone.VisionTransformer` in the DINOv2 layout (a preset such
 as ``compact_xs14``), trained whole, so that its weights file loads wherever ``--model.backbone.weights``

@@ -154,7 +154,7 @@ def _bundle_parts(probe_file: DeployableProbe, backbone: BackboneConfig, weights
                       "gaft_version": recorded.get("gaft_version")},
             "gaft_version": __version__,
             "date": now(),
-            # a probe no better than always-hazard on held-out scenarios (docs/method.md §15): detect prints it
+            # a probe no better than always-hazard on held-out scenarios (docs/method.md §16): detect prints it
             "warnings": [probe_file.estimate["degenerate"]] if probe_file.estimate.get("degenerate") else [],
         },
     }

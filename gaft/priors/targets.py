@@ -1,4 +1,4 @@
-"""Dense per-patch geometry targets from depth and the camera, for pretraining a backbone (docs/method.md §15).
+"""Dense per-patch geometry targets from depth and the camera, for pretraining a backbone (docs/method.md §16).
 
 What a ViT patch should be able to say about its piece of the scene without any label: how near it is
 (inverse depth), which way its surface faces (unit normal), and how far it stands out of the ground

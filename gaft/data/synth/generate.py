@@ -35,7 +35,7 @@ PRESETS = {
     "paper": {"traversal_frames": 3000, "scale": 1.0},
     "small": {"traversal_frames": 300, "scale": 0.2},
     "tiny": {"traversal_frames": 24, "scale": 0.06},
-    # the label-free RGB-D corpus of `gaft pretrain` (docs/method.md §15): its own scenes, no hazard set
+    # the label-free RGB-D corpus of `gaft pretrain` (docs/method.md §16): its own scenes, no hazard set
     "pretrain": {"traversal_frames": 480, "scale": 0.2, "corpus": "pretrain"},
     "pretrain_tiny": {"traversal_frames": 24, "scale": 0.06, "corpus": "pretrain"},
 }
