@@ -96,13 +96,7 @@ def schedule(
     """
     console, steps = run.console, run.steps
     order = {s.id: k for k, s in enumerate(steps)}
-    todo = []
-    for step, state in zip(steps, run.states, strict=True):
-        if state == DONE:
-            run.note(StepRecord(step.id, "skipped"))
-            console.print(f"{run.head(step)}: done, skipped")
-        else:
-            todo.append(step)
+    todo = _pending(run)
     by_id = {s.id: s for s in todo}
     state_of = {s.id: st for s, st in zip(steps, run.states, strict=True)}
     sorter = TopologicalSorter({s.id: [a for a in s.after if a in by_id] for s in todo})
@@ -154,13 +148,29 @@ def schedule(
             run.note(StepRecord(item.step.id, "failed", time.perf_counter() - item.t0, 130), log=log_records)
         console.print("[yellow]interrupted; rerun the same command to resume[/]")
         raise
-    rest = [s for s in todo if s.id not in started]
+    _not_run(run, [s for s in todo if s.id not in started], launched)
+    return failed
+
+
+def _pending(run: StudyRun) -> list[Step]:
+    """The steps that are not done, in plan order; the done ones are recorded as skipped."""
+    todo = []
+    for step, state in zip(run.steps, run.states, strict=True):
+        if state == DONE:
+            run.note(StepRecord(step.id, "skipped"))
+            run.console.print(f"{run.head(step)}: done, skipped")
+        else:
+            todo.append(step)
+    return todo
+
+
+def _not_run(run: StudyRun, rest: list[Step], launched: int) -> None:
+    """Record the steps that never started, and say why (--max_steps, or a failed step they depend on)."""
     run.records += [StepRecord(s.id, "not run") for s in rest]
     if rest:
         why = "as asked (--max_steps)" if run.max_steps is not None and launched >= run.max_steps \
             else "after a failed step they depend on"
-        console.print(f"{len(rest)} step(s) not run {why}; rerun to go on.")
-    return failed
+        run.console.print(f"{len(rest)} step(s) not run {why}; rerun to go on.")
 
 
 class LocalPool:
