@@ -189,12 +189,10 @@ def _broken_sets(where: Path) -> None:
     """Hazard sets with one bad line each (Latin-1 text, a 100000×100000 PNG header, a 1×1 image), a
     traversal set with 8-bit depth maps and one of 1×1 frames."""
     import cv2
+    from manifest_fixtures import LATIN1, png_header_only
     from rgbd_fixtures import write_set
 
     from gaft.camera import Camera
-
-    sys.path.insert(0, str(REPO / "tests" / "data"))
-    from test_manifest_reader import LATIN1, png_header_only
 
     lines = {"latin1": LATIN1 + b",0,\n", "bomb": b"bomb.png,0,\n", "tiny": b"tiny.png,0,\n"}
     for name, line in lines.items():

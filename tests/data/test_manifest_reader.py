@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-import struct
-import zlib
-
 import cv2
 import numpy as np
 import pytest
+from manifest_fixtures import LATIN1, png_header_only
 from rgbd_fixtures import write_set
 
 from gaft.camera import Camera
@@ -16,17 +14,6 @@ from gaft.data.manifest import ManifestFileError, read_manifest
 from gaft.data.rgbd import DatasetError, FrameError, TraversalSet
 
 SMALL = Camera(fx=50.0, fy=50.0, cx=15.5, cy=11.5, width=32, height=24)
-LATIN1 = "b\xe9b\xe9.png".encode("latin-1")  # "bébé.png" saved as Latin-1: not UTF-8
-
-
-def png_header_only(width: int, height: int) -> bytes:
-    """A PNG whose header claims ``width`` × ``height`` (8-bit RGB) and whose only pixels are a few bytes."""
-    def chunk(kind: bytes, data: bytes) -> bytes:
-        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
-
-    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
-    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\x00" * 16)) + \
-        chunk(b"IEND", b"")
 
 
 def test_the_reader_names_each_line_that_is_not_utf8_and_reads_the_rest(tmp_path):
