@@ -1,4 +1,4 @@
-"""RGB-D traversal sets (docs/method.md §2.1): manifest, camera files, depth and RGB reading.
+"""RGB-D traversal sets (docs/method.md §2.1): manifest and camera files (one frame's files: frame_files.py).
 
 Layout::
 
@@ -25,15 +25,14 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from gaft.camera import Camera
-from gaft.data.image_header import ImageHeaderError, image_header
+from gaft.data.frame_files import DepthEncoding, FrameError, read_depth, read_rgb  # re-exported: the set's readers
 from gaft.data.manifest import MIN_FRAME_SIDE, ManifestFileError, read_manifest, timestamp_problem
 from gaft.data.root import OUTSIDE_ROOT_HINT, RootGuard
 from gaft.errors import UserError
-from gaft.io import file_sha256, numpy_file_problem
+from gaft.io import file_sha256
 
 log = logging.getLogger(__name__)
 
@@ -52,23 +51,7 @@ class DatasetError(UserError, ValueError):
     """A problem with the set as a whole (manifest or camera file); names the file and line or key."""
 
 
-class FrameError(UserError, ValueError):
-    """A problem with one frame's files. ``reason`` is a short code used to count failures."""
-
-    def __init__(self, reason: str, message: str) -> None:
-        super().__init__(message)
-        self.reason = reason
-
-
 # camera ---------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class DepthEncoding:
-    """How a camera file says its depth is stored."""
-
-    scale: float = 0.001  # metres per stored unit of a 16-bit depth PNG
-    max: float | None = None  # depth at or beyond this (metres) is invalid
 
 
 @dataclass(frozen=True)
@@ -158,83 +141,6 @@ def _listing(problems: list[str], path: Path) -> str:
     if len(problems) == 1:
         return problems[0]
     return f"{len(problems)} problems in {path}:\n  " + "\n  ".join(problems)
-
-
-# files ----------------------------------------------------------------------------------------
-
-
-def _decode(path: Path, what: str) -> np.ndarray:
-    if not path.is_file():
-        raise FrameError("missing_file", f"{what} file {path} does not exist")
-    if path.suffix.lower() in (".png", ".jpg", ".jpeg"):  # judged by the header first: truncation, a decode bomb
-        try:
-            image_header(path)
-        except ImageHeaderError as exc:
-            raise FrameError("unreadable_file", f"{what} file {path} is not a readable image: {exc}") from exc
-    try:
-        buffer = np.fromfile(path, dtype=np.uint8)
-    except OSError as exc:
-        raise FrameError("unreadable_file", f"{what} file {path} cannot be read: {exc}") from exc
-    image = cv2.imdecode(buffer, cv2.IMREAD_UNCHANGED) if buffer.size else None
-    if image is None:
-        raise FrameError("unreadable_file", f"{what} file {path} is not a readable image (corrupt or truncated?)")
-    return image
-
-
-def read_depth(path: str | os.PathLike, encoding: DepthEncoding) -> np.ndarray:
-    """Depth map [H, W] float32 metres, 0 where invalid, from a 16-bit PNG or a float .npy file."""
-    path = Path(path)
-    suffix = path.suffix.lower()
-    if suffix == ".npy":
-        if not path.is_file():
-            raise FrameError("missing_file", f"depth file {path} does not exist")
-        try:
-            problem = numpy_file_problem(path, "npy")
-            if problem:
-                raise FrameError("unreadable_file", f"depth file {path} is not a readable .npy array: {problem}")
-            raw = np.load(path, allow_pickle=False)
-        except (OSError, EOFError) as exc:
-            raise FrameError("unreadable_file", f"depth file {path} is not a readable .npy array: {exc}") from exc
-        except ValueError as exc:
-            if "allow_pickle" in str(exc):
-                raise FrameError("bad_depth_format", f"depth file {path} holds Python objects (an object array, "
-                                                     "never unpickled); expected a 2-D float array of metres") from exc
-            raise FrameError("unreadable_file", f"depth file {path} is not a readable .npy array: {exc}") from exc
-        if raw.ndim != 2 or not np.issubdtype(raw.dtype, np.floating):
-            raise FrameError("bad_depth_format", f"depth file {path}: expected a 2-D float array of metres, "
-                                                 f"got dtype {raw.dtype} with shape {raw.shape}")
-        depth = raw.astype(np.float32, copy=True)
-    elif suffix == ".png":
-        raw = _decode(path, "depth")
-        if raw.dtype == np.uint8:
-            raise FrameError("bad_depth_format", f"depth file {path} is an 8-bit image: looks like a "
-                                                 "visualisation, not depth: expected 16-bit")
-        if raw.dtype != np.uint16 or raw.ndim != 2:
-            raise FrameError("bad_depth_format", f"depth file {path}: expected a single-channel 16-bit PNG, got "
-                                                 f"dtype {raw.dtype} with {1 if raw.ndim == 2 else raw.shape[2]} "
-                                                 "channels")
-        depth = raw.astype(np.float32) * np.float32(encoding.scale)
-    else:
-        raise FrameError("bad_depth_format", f"depth file {path}: expected a .png (16-bit) or .npy file")
-    with np.errstate(invalid="ignore"):
-        valid = np.isfinite(depth) & (depth > 0)
-        if encoding.max is not None:
-            valid &= depth < encoding.max
-    depth[~valid] = 0.0
-    return depth
-
-
-def read_rgb(path: str | os.PathLike) -> np.ndarray:
-    """RGB image [H, W, 3] uint8 (grey images are repeated, alpha is dropped)."""
-    path = Path(path)
-    image = _decode(path, "RGB")
-    if image.dtype != np.uint8:
-        raise FrameError("bad_rgb_format", f"RGB file {path}: expected an 8-bit image, got dtype {image.dtype}")
-    if image.ndim == 2:
-        return np.repeat(image[:, :, None], 3, axis=2)
-    if image.shape[2] == 4:
-        return cv2.cvtColor(image, cv2.COLOR_BGRA2RGB)
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)  # OpenCV decodes to BGR
 
 
 # the set --------------------------------------------------------------------------------------
