@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from gaft.data.failures import FailureTally
-from gaft.data.frame_prior import READER_FAILURES, UNEXPECTED, compute_prior, prior_hints
+from gaft.data.failures import READER_FAILURES, UNEXPECTED, FailureTally, prior_hints
+from gaft.data.frame_prior import compute_prior
 from gaft.data.rgbd import MANIFEST, FrameError, TraversalSet
 from gaft.priors.variants import GeometricPrior
 

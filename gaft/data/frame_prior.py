@@ -15,7 +15,11 @@ from pathlib import Path
 import numpy as np
 
 from gaft.camera import Camera
-from gaft.data.failures import FailureTally
+from gaft.data.failures import (  # the reasons, their summary and hints live in the failures module
+    UNEXPECTED,
+    FailureTally,
+    prior_hints,
+)
 from gaft.data.preprocess import Preprocessed, preprocess
 from gaft.data.rgbd import DatasetError, FrameError, TraversalSet
 from gaft.errors import UserError
@@ -38,7 +42,6 @@ from gaft.priors.cache import (
 from gaft.priors.variants import GeometricPrior, PriorResult, limit_blas_threads
 
 PREVIEW_DIR = "previews"
-UNEXPECTED = "unexpected_error"  # reason of a frame that failed in a way no reader anticipated
 NOT_COMPUTED = "not_computed"  # a frame of the set with no npz in the folder after the run
 
 
@@ -72,10 +75,6 @@ def compute_frame_prior(dataset: TraversalSet, index: int, prior: GeometricPrior
 
 # the resumable job ----------------------------------------------------------------------------
 
-RANSAC_FAILURES = ("degenerate_seed_points", "low_inlier_fraction", "implausible_plane")
-READER_FAILURES = ("missing_file", "unreadable_file", "bad_depth_format", "size_mismatch", "bad_rgb_format",
-                   "too_small", UNEXPECTED)
-MILLIMETRE_DEPTH = 50.0  # metres: a median valid depth beyond this is almost surely millimetres read as metres
 INDEX_EVERY_S = 10.0  # how often a running job rewrites inputs.json (the npz files hold the same fingerprints)
 
 
@@ -89,34 +88,6 @@ class NothingProducedError(DatasetError):
     def __init__(self, message: str, reasons: dict[str, int], hints: list[str], summary: dict | None = None) -> None:
         super().__init__(message)
         self.reasons, self.hints, self.summary = dict(reasons), list(hints), summary
-
-
-def prior_hints(failures: dict[str, int], frames: int, median_depth: float | None) -> list[str]:
-    """What to check, from the failures by reason over ``frames`` frames and the median valid depth (metres)."""
-    hints = []
-    if median_depth is not None and median_depth > MILLIMETRE_DEPTH:
-        hints.append(f"the median valid depth is {median_depth:.0f} m: depth values look like millimetres stored as "
-                     "metres: check depth_scale in the camera file (0.001 for millimetres)")
-    if not frames:
-        return hints
-    ransac = sum(failures.get(r, 0) for r in RANSAC_FAILURES)
-    if ransac > frames / 2:
-        hints.append(f"RANSAC found no ground plane on {ransac} of {frames} frames: check depth_scale (depth must be "
-                     "in metres; the inlier threshold is 0.02 m) and the intrinsics; a camera that does not see the "
-                     "ground in its lowest rows needs another prior (FixedPlane, DepthOnly)")
-    if failures.get("too_few_seed_points", 0) > frames / 2:
-        hints.append(f"the lowest image rows hold too little valid depth on {failures['too_few_seed_points']} of "
-                     f"{frames} frames: check depth_max, that the images are upright and that the camera sees the "
-                     "ground just ahead")
-    if failures.get("no_valid_depth", 0) > frames / 2:
-        hints.append(f"no valid depth on {failures['no_valid_depth']} of {frames} frames: check depth_scale and "
-                     "depth_max (depth at or beyond depth_max is invalid) and that the depth files hold depth")
-    unreadable = {r: failures[r] for r in READER_FAILURES if failures.get(r)}
-    if sum(unreadable.values()) > frames / 2:
-        counts = ", ".join(f"{r}: {n}" for r, n in unreadable.items())
-        hints.append(f"{sum(unreadable.values())} of {frames} frames could not be read ({counts}): check the "
-                     "manifest's paths and the camera file's width and height")
-    return hints
 
 
 def frame_inputs(dataset: TraversalSet, index: int, cameras: dict[str, str]) -> dict:
