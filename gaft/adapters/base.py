@@ -11,9 +11,10 @@ adapters off, never a second copy of the backbone. An adapter whose update is a 
 says so with ``mergeable = True`` and implements :meth:`Adapter.merge` (LoRA); export asks the contract, not
 the class.
 
-Specs: :meth:`Adapter.config` names a registered adapter (``{"name": "lora_qkv", "init_args": ...}``, what
-adapter files and bundles record); :meth:`Adapter.class_spec` is the ``class_path`` form that jsonargparse and
-LightningCLI read back (Lightning hyperparameters). :meth:`gaft.registry.Registry.build` reads both.
+One spec form is written: :meth:`Adapter.config`, ``{"name": "lora_qkv", "init_args": ...}`` for a
+registered adapter (``class_path`` for one that is not), in adapter files, bundles and Lightning
+hyperparameters alike. :meth:`gaft.registry.Registry.build` reads it, and the ``class_path`` form a config
+file gives.
 """
 
 from __future__ import annotations
@@ -198,11 +199,6 @@ class Adapter:
         for name in ADAPTERS.names():
             if ADAPTERS.get(name) is cls:
                 return {"name": name, "init_args": dict(self._init_args)}
-        return self.class_spec()
-
-    def class_spec(self) -> dict[str, Any]:
-        """``{"class_path": ..., "init_args": {...}}``: the config form jsonargparse and LightningCLI read back."""
-        cls = type(self)
         return {"class_path": f"{cls.__module__}.{cls.__qualname__}", "init_args": dict(self._init_args)}
 
     def __repr__(self) -> str:

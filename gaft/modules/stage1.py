@@ -68,7 +68,7 @@ class GeoAnchoredAdaptation(pl.LightningModule):
     def __init__(
         self,
         backbone: BackboneConfig,
-        adapter: Adapter,
+        adapter: Adapter | dict[str, Any],
         beta_kl: float,
         lr: float,
         weight_decay: float,
@@ -96,7 +96,7 @@ class GeoAnchoredAdaptation(pl.LightningModule):
         # reads them back as the model config of a resumed fit.
         self.save_hyperparameters({
             "_class_path": f"{type(self).__module__}.{type(self).__qualname__}",
-            "backbone": asdict(backbone), "adapter": adapter.class_spec(), "beta_kl": float(beta_kl), "lr": float(lr),
+            "backbone": asdict(backbone), "adapter": adapter.config(), "beta_kl": float(beta_kl), "lr": float(lr),
             "weight_decay": float(weight_decay), "warmup_frac": float(warmup_frac), "min_lr_frac": float(min_lr_frac),
             "betas": [float(b) for b in betas], "preview_every_n_steps": int(preview_every_n_steps),
             "preview_frames": int(preview_frames), "ablation": _ablation(ablation),

@@ -73,7 +73,7 @@ class SupervisedAdaptation(pl.LightningModule):
                            alpha, gamma)  # validates
         # the init arguments as plain config values, so load_from_checkpoint can rebuild the module
         self.save_hyperparameters({
-            "backbone": asdict(backbone), "adapter": adapter.class_spec(), "pooling": pooling, "lr": float(lr),
+            "backbone": asdict(backbone), "adapter": adapter.config(), "pooling": pooling, "lr": float(lr),
             "weight_decay": float(weight_decay), "head_weight_decay": float(head_weight_decay),
             "warmup_frac": float(warmup_frac), "min_lr_frac": float(min_lr_frac), "betas": [float(b) for b in betas],
             "alpha": float(alpha), "gamma": float(gamma),

@@ -185,3 +185,18 @@ def test_adapter_files_follow_the_checkpoints_lightning_keeps(traversal, tmp_pat
     _trainer(tmp_path, max_epochs=3, callbacks=[again]).fit(_module(), _data(traversal), ckpt_path=str(ck / "ep1.ckpt"))
     assert (ck / "ep1.adapter.safetensors").stat().st_mtime_ns == stamp
     assert (ck / "ep2.adapter.safetensors").is_file()
+
+
+def test_one_spec_form_in_hyperparameters_and_adapter_files(tmp_path):
+    """The module records the adapter as the adapter files do (its registry name), and a module rebuilt from the
+    recorded hyperparameters (what load_from_checkpoint does) has the same adapter."""
+    backbone = BackboneConfig(name="tiny", img_size=28)
+    module = GeoAnchoredAdaptation(backbone, LoRAQKVMLP(r=2), beta_kl=0.05, lr=1e-3, weight_decay=0.0,
+                                   warmup_frac=0.0)
+    spec = {"name": "lora_qkv_mlp", "init_args": {"r": 2, "alpha": 0.5, "alpha_mode": "absolute",
+                                                  "targets": ["attn.qkv", "mlp.fc1", "mlp.fc2"]}}
+    assert module.hparams["adapter"] == spec == module.adapter_spec
+    file = module.export_adapter(tmp_path / "a.adapter.safetensors")
+    assert json.loads(file.with_suffix(".json").read_text())["adapter"] == spec
+    again = GeoAnchoredAdaptation(**{k: v for k, v in module.hparams.items() if k != "_class_path"})
+    assert again.adapter.config() == spec and again.adapter.num_parameters() == module.adapter.num_parameters()
