@@ -15,7 +15,10 @@ reader yields :class:`Frame` records in input order; a frame that cannot be read
 - **Manifest** (gaft's ``manifest.csv``, docs/method.md §2): a hazard set (``path,label,scenario
   [,sequence][,frame_id][,timestamp]``) or an RGB-D traversal set (``rgb,depth[,sequence][,timestamp]``),
   paths relative to the manifest's folder. ``sequence``, ``timestamp`` (seconds), ``label`` and
-  ``frame_id`` are read where present; rows in file order. A missing or unreadable image is an unreadable
+  ``frame_id`` are read where present; rows in file order. The file is read by the training side's
+  reader (:func:`gaft.data.manifest.read_manifest`), so a line of another width, a line that is not UTF-8
+  (a Latin-1 export), a timestamp that is not a finite number or a label other than 0/1 is refused before
+  any frame is read, each problem with its line. A missing or unreadable image is an unreadable
   frame, not an error. A path that leaves the manifest's folder (absolute, ``..``, a symlink out) is
   refused before any frame is read unless ``allow_outside_root`` (the rule of the training manifests,
   :mod:`gaft.data.root`).
@@ -29,7 +32,6 @@ JPEG without its end marker (truncated: OpenCV would decode the part that is the
 
 from __future__ import annotations
 
-import csv
 import math
 import re
 import time
@@ -42,12 +44,16 @@ import cv2
 import numpy as np
 
 from gaft.data.image_header import MAX_PIXELS, ImageHeader, ImageHeaderError, check_header, peek_header
+from gaft.data.manifest import ManifestFileError, read_manifest, timestamp_problem
 from gaft.data.root import RootGuard
 from gaft.deploy.frames import Frame, FrameSource
 from gaft.errors import UserError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 MANIFEST_NAME = "manifest.csv"
+# the columns detect reads (any others are ignored); a manifest needs "path" or "rgb"
+MANIFEST_COLUMNS = ("path", "rgb", "depth", "label", "scenario", "sequence", "frame_id", "timestamp")
+MANIFEST_FORM = "path,label,scenario[,sequence][,frame_id][,timestamp] or rgb,depth[,sequence][,timestamp]"
 MAX_CONSECUTIVE_FAILURES = 16
 SOURCE_KINDS = ("folder", "video", "manifest", "camera", "bag")
 __all__ = ["Frame", "FrameSource", "SourceError", "open_source", "read_image"]  # Frame: gaft.deploy.frames
@@ -224,42 +230,40 @@ class Manifest(FrameSource):
 
     @staticmethod
     def _read(file: Path) -> list[ManifestEntry]:
-        if not file.is_file():
-            raise SourceError(f"{file}: manifest not found")
-        with file.open(newline="", encoding="utf-8-sig") as handle:
-            reader = csv.reader(handle)
-            header = [h.strip() for h in next(reader, None) or []]
-            records = list(reader)
-        column = "path" if "path" in header else "rgb" if "rgb" in header else None
-        if column is None:
+        """The rows of ``file``, read by the training side's manifest reader (:mod:`gaft.data.manifest`).
+
+        That reader locates every problem (a line of another width, a line that is not UTF-8); the
+        checks here are detect's own (an image column, numeric timestamps, 0/1 labels). All problems are
+        reported at once, each as ``file:line: reason``.
+        """
+        try:
+            manifest = read_manifest(file, (), MANIFEST_COLUMNS, form=MANIFEST_FORM)
+        except ManifestFileError as err:
+            raise SourceError(str(err)) from err
+        problems = [f"{file}:{line}: {message}" if line else f"{file}: {message}"
+                    for line, message in manifest.problems]
+        column = "path" if "path" in manifest.columns else "rgb" if "rgb" in manifest.columns else None
+        if manifest.header_ok and column is None:
             raise SourceError(f"{file}:1: a gaft manifest names its images in a 'path' (hazard set) or 'rgb' "
-                              f"(traversal set) column; header is {','.join(header) or 'empty'}")
-        col = {name: header.index(name) for name in (column, "sequence", "timestamp", "label", "scenario",
-                                                     "frame_id") if name in header}
-        problems, entries = [], []
-        for offset, fields in enumerate(records):
-            line = offset + 2
-            if not fields or all(not f.strip() for f in fields):
-                continue
-            if len(fields) != len(header):
-                problems.append(f"{file}:{line}: expected {len(header)} fields, got {len(fields)}")
-                continue
-            get = {name: fields[i].strip() for name, i in col.items()}
-            stamp = None
-            if get.get("timestamp"):
-                try:
-                    stamp = float(get["timestamp"])
-                except ValueError:
-                    problems.append(f"{file}:{line}: timestamp must be a number of seconds, got {get['timestamp']!r}")
+                              f"(traversal set) column; header is {','.join(manifest.columns) or 'empty'}")
+        entries = []
+        for row in manifest.lines:
+            line, get = row.line, row.get
+            stamp_problem = timestamp_problem(get("timestamp"))
+            if stamp_problem:
+                problems.append(f"{file}:{line}: {stamp_problem}")
             label = None
-            if "label" in get:
-                if get["label"] not in ("0", "1"):
-                    problems.append(f"{file}:{line}: label must be 0 or 1, got {get['label']!r}")
+            if "label" in manifest.columns:
+                if get("label") not in ("0", "1"):
+                    problems.append(f"{file}:{line}: label must be 0 or 1, got {get('label')!r}")
                 else:
-                    label = int(get["label"])
-            entries.append(ManifestEntry(path=get[column], line=line, sequence=get.get("sequence", ""),
-                                         timestamp=stamp, label=label, scenario=get.get("scenario", ""),
-                                         frame_id=get.get("frame_id") or get[column]))
+                    label = int(get("label"))
+            stamp = float(get("timestamp")) if get("timestamp") and not stamp_problem else None
+            entries.append(ManifestEntry(path=get(column), line=line, sequence=get("sequence"), timestamp=stamp,
+                                         label=label, scenario=get("scenario"),
+                                         frame_id=get("frame_id") or get(column)))
+        if len(problems) == 1:
+            raise SourceError(problems[0])
         if problems:
             listing = "\n".join(f"  {p}" for p in problems)
             raise SourceError(f"{len(problems)} problem(s) in {file}:\n{listing}")
