@@ -380,6 +380,9 @@ def build_network(bundle: Bundle, device: str | torch.device = "cpu") -> Detecto
                           f"{record['backbone'].get('name')!r} ({_describe(arch, kept)}):\n  " + "\n  ".join(problems))
     check_finite_tensors(bundle.tensors, bundle.source, BundleError)
     backbone.load_state_dict(given, strict=True, assign=True)
+    # a bundle works at one size (preprocess.size): its network refuses another grid, naming the size to
+    # resize to, instead of resampling the position grid silently; HazardDetector resizes every frame first
+    backbone.fix_grid(backbone.grid_size)
     network = DetectorNetwork(backbone, weight, bias, record["probe"].get("pooling", "rollout"))
     network.requires_grad_(False)
     return network.to(device).eval()

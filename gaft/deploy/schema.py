@@ -47,6 +47,18 @@ def integer(low: int | None = None) -> Check:
     return check
 
 
+def integers(length: int, low: int | None = None) -> Check:
+    """A list of ``length`` integers, each passing :func:`integer` with ``low``."""
+    each = integer(low)
+
+    def check(value: Any) -> str | None:
+        if isinstance(value, Sequence) and not isinstance(value, str) and len(value) == length and \
+                all(each(v) is None for v in value):
+            return None
+        return f"a list of {length} values, each {each(None)}"
+    return check
+
+
 def number(low: float | None = None, high: float | None = None, positive: bool = False) -> Check:
     """A finite number (``NaN``/``inf`` refused), optionally in ``[low, high]`` or ``> 0``."""
     def check(value: Any) -> str | None:
@@ -128,6 +140,8 @@ ARCHITECTURE_SCHEMA: Schema = {
     "num_register_tokens": (integer(0), REQUIRED),
     "pos_embed_interpolation": (one_of(*POS_EMBED_INTERPOLATIONS), REQUIRED),
     "pos_embed_antialias": (boolean, REQUIRED),
+    # the weights' stored position grid (rows, cols), when it is not the working grid (docs/method.md §5)
+    "pos_embed_grid": (integers(2, low=1), OPTIONAL),
 }
 
 ADAPTER_SPEC = nullable(mapping)

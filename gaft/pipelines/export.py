@@ -104,6 +104,7 @@ def build_network(backbone: BackboneConfig, adapter_file: str | Path | None, pro
             model = adapter.backbone
     if probe.dim != model.embed_dim:
         raise ExportError(f"{probe.source}: the probe has dim {probe.dim}, the backbone's width is {model.embed_dim}")
+    model.fix_grid(model.grid_size)  # the bundle's and the graph's one size: another is refused, not resampled
     network = DetectorNetwork(model, torch.from_numpy(probe.weight.copy()), torch.tensor([probe.bias]), probe.pooling)
     network.requires_grad_(False)
     return network.eval(), entry

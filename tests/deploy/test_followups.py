@@ -80,3 +80,65 @@ def test_detect_manifest_keeps_paths_below_its_folder_unless_allowed(tmp_path):
         open_source(inner)
     frames = list(open_source(inner, allow_outside_root=True))
     assert [f.error for f in frames] == [None, None] and frames[1].rgb is not None
+
+
+# a bundle's network is fixed to its working grid; HazardDetector resizes every frame to it ---------
+
+
+@pytest.fixture(scope="module")
+def tiny_bundle(tmp_path_factory) -> Path:
+    """A bundle of a random 2-block ViT at 28 px whose stored position grid (3×3) is not its working grid (2×2)."""
+    import torch
+
+    from gaft.backbone.vit import VisionTransformer
+    from gaft.data.preprocess import IMAGENET_MEAN, IMAGENET_STD
+    from gaft.deploy.bundle import write_bundle
+    from gaft.deploy.network import DetectorNetwork
+
+    torch.manual_seed(0)
+    backbone = VisionTransformer(img_size=28, patch_size=14, embed_dim=32, depth=2, num_heads=2,
+                                 layerscale_init=1.0, pos_embed_grid=(3, 3))
+    weight = torch.randn(32, generator=torch.Generator().manual_seed(1))
+    network = DetectorNetwork(backbone, weight, torch.zeros(1)).eval()
+    return write_bundle(tmp_path_factory.mktemp("bundle"), network, name="tiny", adapter=None,
+                        probe={"threshold": 0.0, "threshold_by": "cv", "estimate": {}},
+                        preprocess={"size": 28, "crop": 448, "mean": IMAGENET_MEAN.tolist(),
+                                    "std": IMAGENET_STD.tolist()},
+                        provenance={"test": True})
+
+
+def test_bundle_records_its_stored_grid_and_its_network_refuses_another_grid(tiny_bundle):
+    import torch
+
+    from gaft.deploy.bundle import BundleError, build_network, read_bundle
+    from gaft.deploy.schema import DETECTOR_SCHEMA, validate
+
+    bundle = read_bundle(tiny_bundle)
+    assert bundle.record["backbone"]["architecture"]["pos_embed_grid"] == [3, 3]
+    network = build_network(bundle)
+    assert network.backbone.pos_embed_grid == (3, 3) and network.backbone.fixed_grid == (2, 2)
+    logit, heatmap = network(torch.zeros(2, 3, 28, 28))
+    assert logit.shape == (2,) and heatmap.shape == (2, 2, 2)
+    with pytest.raises(ValueError, match=r"fixed to a 2x2 patch grid \(28x28 px\); got 42x28: resize the input"):
+        network(torch.zeros(1, 3, 42, 28))
+    arch = {**bundle.record["backbone"]["architecture"], "pos_embed_grid": [3, 0]}
+    bad = {**bundle.record, "backbone": {**bundle.record["backbone"], "architecture": arch}}
+    with pytest.raises(BundleError, match=r"key 'backbone.architecture.pos_embed_grid': expected a list of 2 "
+                                          r"values, each an integer >= 1, got \[3, 0\]"):
+        validate(bad, DETECTOR_SCHEMA, "detector.json", BundleError)
+
+
+def test_detector_resizes_frames_of_any_size_to_the_bundle_grid(tiny_bundle):
+    from gaft.deploy.detector import HazardDetector
+
+    detector = HazardDetector.load(tiny_bundle)
+    rng = np.random.default_rng(0)
+    frame = rng.integers(0, 256, (70, 70, 3), dtype=np.uint8)  # square: the crop is the whole frame
+    by_hand = cv2.resize(frame, (28, 28), interpolation=cv2.INTER_AREA)
+    wide = rng.integers(0, 256, (36, 50, 3), dtype=np.uint8)  # bottom-centre square crop, then the resize
+    wide_by_hand = cv2.resize(wide[:, 7:43], (28, 28), interpolation=cv2.INTER_AREA)
+    got = detector([frame, wide]).probability
+    want = detector([by_hand, wide_by_hand]).probability
+    # the same pixels reach the network by two paths (batched with other frames): a tolerance, not bits
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-5)
+    assert detector(frame).heatmap.shape == (1, 2, 2)
