@@ -22,7 +22,7 @@ from __future__ import annotations
 import inspect
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
-from typing import Any
+from typing import Any, NotRequired, TypedDict
 
 import torch
 from torch import Tensor, nn
@@ -43,6 +43,13 @@ class AdapterLayer(nn.Module):
         for name, param in self.named_parameters():
             if name != "base_layer" and not name.startswith("base_layer."):
                 yield name, param
+
+
+class AdapterByName(TypedDict):
+    """An adapter spec by registry name, as :meth:`Adapter.config` writes it: ``{name, init_args}``."""
+
+    name: str
+    init_args: NotRequired[dict[str, Any]]
 
 
 class Adapter:

@@ -28,7 +28,7 @@ from lightning.pytorch.utilities import rank_zero_info
 from torch import Tensor
 from torch.optim.lr_scheduler import LambdaLR
 
-from gaft.adapters.base import Adapter
+from gaft.adapters.base import Adapter, AdapterByName
 from gaft.adapters.io import backbone_record, save_adapter
 from gaft.backbone import BackboneConfig, attention_rollout
 from gaft.errors import UserError
@@ -68,7 +68,7 @@ class GeoAnchoredAdaptation(pl.LightningModule):
     def __init__(
         self,
         backbone: BackboneConfig,
-        adapter: Adapter | dict[str, Any],
+        adapter: Adapter | AdapterByName,
         beta_kl: float,
         lr: float,
         weight_decay: float,

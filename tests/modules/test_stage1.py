@@ -200,3 +200,22 @@ def test_one_spec_form_in_hyperparameters_and_adapter_files(tmp_path):
     assert json.loads(file.with_suffix(".json").read_text())["adapter"] == spec
     again = GeoAnchoredAdaptation(**{k: v for k, v in module.hparams.items() if k != "_class_path"})
     assert again.adapter.config() == spec and again.adapter.num_parameters() == module.adapter.num_parameters()
+
+
+def test_an_adapter_spec_by_name_is_accepted_and_a_misspelt_argument_is_not(tmp_path, capsys, monkeypatch):
+    """``model.adapter`` takes the class_path form of configs and the name form of the records; a misspelt
+    init argument is still refused (it does not slip through as some other mapping)."""
+    import sys
+    from pathlib import Path
+
+    from gaft.cli import main
+
+    monkeypatch.setattr(sys, "argv", ["gaft"])
+    demo = str(Path(__file__).resolve().parents[2] / "configs" / "gaft" / "demo.yaml")
+    assert main(["fit", "--config", demo, "--data.root", str(tmp_path), "--model.adapter.init_args.rr", "2",
+                 "--print_config"]) == 2
+    assert "model.adapter: Option 'rr' is not accepted" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["fit", "--config", demo, "--data.root", str(tmp_path), "--model.adapter",
+              '{"name": "lora_qkv", "init_args": {"r": 4}}', "--print_config"])
+    assert "name: lora_qkv" in capsys.readouterr().out
