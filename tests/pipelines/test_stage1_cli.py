@@ -87,29 +87,6 @@ def _losses(metrics: Path) -> list[float]:
     return [float(r["train/loss_step"]) for r in rows if r.get("train/loss_step")]
 
 
-def test_ddp_two_processes_matches_one_process_on_the_same_global_batch(traversal, tmp_path):
-    overlay = tmp_path / "overlay.yaml"
-    overlay.write_text(yaml.safe_dump({
-        "trainer": {"max_steps": 4, "log_every_n_steps": 1, "enable_progress_bar": False,
-                    "enable_model_summary": False, "num_sanity_val_steps": 0, "enable_checkpointing": False,
-                    "callbacks": [], "logger": {"class_path": "lightning.pytorch.loggers.CSVLogger",
-                                                "init_args": {"save_dir": str(tmp_path / "logs")}}},
-        "model": {"init_args": {"preview_every_n_steps": 0}},
-        "data": {"init_args": {"root": str(traversal), "num_workers": 0, "val_frac": 0.2}},
-    }))
-    base = ["fit", "--config", str(CONFIGS / "demo.yaml"), "--config", str(overlay)]
-    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
-    ddp = subprocess.run([sys.executable, "-m", "gaft", *base, "--data.batch_size", "2", "--trainer.devices", "2",
-                          "--trainer.strategy", "ddp", "--trainer.logger.init_args.name", "ddp"],
-                         cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
-    assert ddp.returncode == 0, ddp.stderr[-3000:]
-    lightning_cli([*base, "--data.batch_size", "4", "--trainer.logger.init_args.name", "one"])
-    two, one = (_losses(tmp_path / "logs" / name / "version_0" / "metrics.csv") for name in ("ddp", "one"))
-    assert len(one) == len(two) == 4
-    assert one[-1] < one[0]  # it trains
-    assert two == pytest.approx(one, rel=1e-4, abs=1e-6)
-
-
 def _fit_args(root: Path, runs: Path, name: str) -> list[str]:
     return ["fit", "--config", str(CONFIGS / "demo.yaml"), "--data.root", str(root), "--data.num_workers", "0",
             "--data.batch_size", "2", "--data.val_frac", "0.2", "--data.size", "42", "--model.backbone.img_size", "42",
@@ -216,6 +193,9 @@ sys.exit(main(sys.argv[1:]))
 
 
 def test_two_nodes_through_slurm_ranks_write_the_adapter_once_and_match_one_process(traversal, tmp_path):
+    """Two DDP ranks over gloo, started as SLURM starts them: the ranks' losses equal one process on the same
+    global batch, and only rank 0 writes adapter files. (Lightning's own ``--trainer.devices 2`` launcher runs
+    the same per-rank steps; one two-process fit in the suite tests both.)"""
     import socket
 
     from safetensors.torch import load_file
@@ -263,5 +243,8 @@ def test_two_nodes_through_slurm_ranks_write_the_adapter_once_and_match_one_proc
     assert got.keys() == want.keys()
     for key in want:
         torch.testing.assert_close(got[key], want[key], rtol=1e-3, atol=1e-4)  # Adam amplifies ~1e-7 steps
-    assert _losses(two.parent / "metrics.csv") == pytest.approx(_losses(single.parent / "metrics.csv"), rel=1e-4,
-                                                                abs=1e-6)
+    # two ranks of batch 2 step on the same global batch as one process of batch 4 (DDP averages the gradients;
+    # the sampler gives each rank its half): the same losses within float noise, and it trains
+    losses_two, losses_one = _losses(two.parent / "metrics.csv"), _losses(single.parent / "metrics.csv")
+    assert len(losses_one) == len(losses_two) == 4 and losses_one[-1] < losses_one[0]
+    assert losses_two == pytest.approx(losses_one, rel=1e-4, abs=1e-6)
