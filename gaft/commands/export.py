@@ -52,6 +52,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--alarm", type=str, default="1/1", help="temporal alarm rule k/n of the gate's event metrics")
     parser.add_argument("--budget", type=GateBudget, default=GateBudget(),
                         help="how far an exported form may stray from the eager model (--budget.max_logit_delta ...)")
+    parser.add_argument("--allow_adapter_without_json", type=bool, default=False,
+                        help="export an adapter file whose JSON record (NAME.json) is missing, trusting the record "
+                             "in its safetensors header")
 
 
 def run(cfg) -> int:
@@ -67,7 +70,7 @@ def run(cfg) -> int:
         parse_alarm(cfg.alarm)
         result = export_detector(cfg.out, cfg.backbone, cfg.probe, cfg.adapter, cfg.format, cfg.input_size,
                                  cfg.opset, quantize=cfg.quantize, check=cfg.check, alarm=cfg.alarm, budget=budget,
-                                 exporter=cfg.exporter)
+                                 exporter=cfg.exporter, allow_adapter_without_json=cfg.allow_adapter_without_json)
     except (UserError, AlarmRuleError, OSError) as err:
         print(f"gaft export: {err}", file=sys.stderr)
         return 2

@@ -48,6 +48,9 @@ def add_fit_arguments(parser) -> None:
                         help="temporal alarm rule k/n the detector will run with (the budget and the event metrics "
                              "are measured under it)")
     parser.add_argument("--out", type=str, required=True, help="output folder of the probe (and the feature files)")
+    parser.add_argument("--allow_adapter_without_json", type=bool, default=False,
+                        help="fit on an adapter file whose JSON record (NAME.json) is missing, trusting the record "
+                             "in its safetensors header")
 
 
 def run_fit(cfg) -> int:
@@ -76,7 +79,7 @@ def run_fit(cfg) -> int:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ThresholdScaleWarning)  # printed below, once, as one line
             result = run_probe_fit(trainer, cfg.model, cfg.data, cfg.out, cfg.threshold_by,
-                                   cfg.false_alarms_per_1k, cfg.alarm)
+                                   cfg.false_alarms_per_1k, cfg.alarm, cfg.allow_adapter_without_json)
     except (UserError, SplitError, AlarmRuleError, OSError) as err:
         print(f"gaft probe fit: {err}", file=sys.stderr)
         return 2

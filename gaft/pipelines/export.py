@@ -45,7 +45,7 @@ from gaft.deploy.bundle import (
 )
 from gaft.deploy.bundle import build_network as read_network
 from gaft.deploy.network import DetectorModule, DetectorNetwork
-from gaft.deploy.provenance import adapter_provenance, now
+from gaft.deploy.provenance import adapter_provenance, now, require_adapter_json
 from gaft.evaluation.deploy_probe import DeployableProbe, load_probe
 from gaft.io import file_sha256
 from gaft.pipelines.export_gate import CheckSet, GateBudget, gate_failure, run_gate
@@ -207,9 +207,14 @@ def export_detector(
     alarm: str = "1/1",
     budget: GateBudget | None = None,
     exporter: str = "auto",
+    allow_adapter_without_json: bool = False,
 ) -> ExportResult:
-    """Write the detector bundle ``out/`` (and its graphs with ``format="onnx"``); see the module docstring."""
+    """Write the detector bundle ``out/`` (and its graphs with ``format="onnx"``); see the module docstring.
+
+    ``allow_adapter_without_json``: accept an adapter file whose ``.json`` record is missing (its header's copy).
+    """
     _refuse_request(format, input_size, quantize, check)
+    require_adapter_json(adapter, allow_adapter_without_json, ExportError)
     probe_file = load_probe(probe)
     weights_sha256 = backbone.weights_hash()
     check_provenance(probe_file, backbone, adapter, weights_sha256)

@@ -24,7 +24,7 @@ from typing import Any
 import lightning.pytorch as pl
 
 from gaft.adapters.io import backbone_record
-from gaft.deploy.provenance import adapter_provenance, now
+from gaft.deploy.provenance import adapter_provenance, now, require_adapter_json
 from gaft.evaluation.deploy_probe import (
     DEFAULT_RULE,
     DeployableProbe,
@@ -73,8 +73,12 @@ def origin(extractor: HazardFeatureExtractor, datamodule, table) -> dict[str, An
 
 def run_probe_fit(trainer: pl.Trainer, extractor: HazardFeatureExtractor, datamodule, out: str | Path,
                   threshold_by: str = DEFAULT_RULE, false_alarms_per_1k: float | None = None,
-                  alarm: str = "1/1") -> ProbeFitResult | None:
-    """Features (cached), the deployable probe and its files in ``out``; what was written (rank 0, else ``None``)."""
+                  alarm: str = "1/1", allow_adapter_without_json: bool = False) -> ProbeFitResult | None:
+    """Features (cached), the deployable probe and its files in ``out``; what was written (rank 0, else ``None``).
+
+    ``allow_adapter_without_json``: accept an adapter file whose ``.json`` record is missing (its header's copy).
+    """
+    require_adapter_json(extractor.adapter_file, allow_adapter_without_json, ProbeFileError)
     out = Path(out)
     if out.exists() and not out.is_dir():  # before the feature extraction, not after it
         raise ProbeFileError(f"--out {out}: is a file, not a folder")

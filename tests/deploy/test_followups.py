@@ -142,3 +142,78 @@ def test_detector_resizes_frames_of_any_size_to_the_bundle_grid(tiny_bundle):
     # the same pixels reach the network by two paths (batched with other frames): a tolerance, not bits
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-5)
     assert detector(frame).heatmap.shape == (1, 2, 2)
+
+
+# gaft probe fit and gaft export refuse an adapter file without its JSON record ---------------------
+
+CONFIGS = Path(__file__).resolve().parents[2] / "configs" / "probe"
+
+
+@pytest.fixture(scope="module")
+def lone_adapter(tmp_path_factory) -> dict[str, Path]:
+    """A LoRA adapter file whose ``.json`` record was not copied beside it, and a small hazard set."""
+    from hazard_fixtures import make_hazard_set
+
+    from gaft.adapters import ADAPTERS
+    from gaft.adapters.io import json_path, save_adapter
+    from gaft.backbone import BackboneConfig
+
+    base = tmp_path_factory.mktemp("lone")
+    backbone = BackboneConfig(name="tiny", img_size=42)
+    with pytest.warns(Warning):  # random initialisation
+        adapter = ADAPTERS.build({"name": "lora_qkv", "init_args": {"r": 2}}).inject(backbone.build())
+    path = save_adapter(base / "lora.safetensors", adapter, backbone)
+    json_path(path).unlink()
+    return {"adapter": path, "hazard": make_hazard_set(base / "hazard", {"log": 2, "protrusion": 2}, normals=4)}
+
+
+def _missing_json_line(command: str, adapter: Path) -> str:
+    return (f"gaft {command}: {adapter.with_suffix('.json')}: missing, the JSON record of the adapter file {adapter} "
+            "(what it was trained on); copy it beside the .safetensors, or pass --allow_adapter_without_json true "
+            "to trust the record in the file's header")
+
+
+def _own_lines(capsys) -> list[str]:
+    """stderr without Lightning's ``INFO: GPU available ...`` lines of the Trainer (built before the run)."""
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert not any("Traceback" in line for line in lines)
+    return [line for line in lines if not line.startswith("INFO: ")]
+
+
+@pytest.mark.filterwarnings("ignore::gaft.backbone.RandomInitWarning")
+def test_probe_fit_refuses_an_adapter_without_its_json_before_extracting(lone_adapter, tmp_path, monkeypatch,
+                                                                         capsys, plain_argv):
+    from gaft.backbone import VisionTransformer
+    from gaft.cli import main
+
+    def no_forward(*args, **kwargs):
+        raise AssertionError("the features were extracted before the adapter's record was checked")
+
+    monkeypatch.setattr(VisionTransformer, "forward", no_forward)
+    out = tmp_path / "a_file"
+    out.write_text("not a folder")
+    args = ["probe", "fit", "--config", str(CONFIGS / "gaft.yaml"), "--data.root", str(lone_adapter["hazard"]),
+            "--data.size", "42", "--data.num_workers", "0", "--model.backbone.name", "tiny",
+            "--model.backbone.img_size", "42", "--model.method", "gaft_qkv", "--model.cache_dir",
+            str(tmp_path / "cache"), "--trainer.accelerator", "cpu", "--out", str(out),
+            "--model.adapter", str(lone_adapter["adapter"]), "--model.run", "0"]
+    assert main(args) == 2
+    assert _own_lines(capsys) == [_missing_json_line("probe fit", lone_adapter["adapter"])]
+    # trusted with the flag: the run goes on to its next check (--out is a file), still before any forward
+    assert main([*args, "--allow_adapter_without_json", "true"]) == 2
+    assert _own_lines(capsys) == [f"gaft probe fit: --out {out}: is a file, not a folder"]
+
+
+@pytest.mark.filterwarnings("ignore::gaft.backbone.RandomInitWarning")
+def test_export_refuses_an_adapter_without_its_json(lone_adapter, tmp_path, capsys, plain_argv):
+    from gaft.cli import main
+
+    args = ["export", "--backbone.name", "tiny", "--backbone.img_size", "42", "--adapter",
+            str(lone_adapter["adapter"]), "--probe", str(tmp_path / "probe"), "--out", str(tmp_path / "detector")]
+    assert main(args) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [_missing_json_line("export", lone_adapter["adapter"])]
+    assert not (tmp_path / "detector").exists()
+    # trusted with the flag: the export goes on and meets the next problem, the missing probe
+    assert main([*args, "--allow_adapter_without_json", "true"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("gaft export: ") and "probe" in err[0] and ".json: missing" not in err[0]
