@@ -68,7 +68,29 @@ class FeatureTable:
             raise FeatureFileError(f"{self.origin}: " + "; ".join(problems))
 
     def _coerce_and_check(self) -> list[str]:
-        problems: list[str] = []
+        """Every schema problem of the table, in the order a reader fixes them; the columns are coerced to
+        their dtypes on the way. A problem that makes the later checks meaningless (a non-float feature
+        array, a column of another length, labels that are not 0/1) ends the list there."""
+        problem = self._coerce_features()
+        if problem:
+            return [problem]
+        problems = self._coerce_columns()
+        if problems:
+            return problems
+        if not np.isfinite(self.features).all():
+            problems.append(f"key 'features' holds NaN or inf in {_rows(~np.isfinite(self.features).all(1))}")
+        problem = self._coerce_flags()
+        if problem:
+            return [*problems, problem]
+        problems += self._row_problems()
+        problems += self._variant_problems()
+        problems += self._scenario_problems(earlier=bool(problems))
+        if not isinstance(self.meta, dict):
+            problems.append(f"key 'meta_json' must hold a JSON object, got {type(self.meta).__name__}")
+        return problems
+
+    def _coerce_features(self) -> str | None:
+        """``features`` as float32 [N, D], or why it is not a real float matrix."""
         features = np.asarray(self.features)
         if features.ndim != 2 or features.dtype.kind != "f":
             # integers are no pooled embedding (a label or index array saved under the wrong key), and a cast
@@ -76,10 +98,15 @@ class FeatureTable:
             numbers = " (features are the pooled float embeddings gaft writes, not integers or booleans)"
             kind = {"c": " (complex: the imaginary part would be dropped)", "i": numbers, "u": numbers,
                     "b": numbers}.get(features.dtype.kind, "")
-            return [f"key 'features' must be a real float array [N, D], got dtype {features.dtype}{kind} shape "
-                    f"{features.shape}"]
+            return (f"key 'features' must be a real float array [N, D], got dtype {features.dtype}{kind} shape "
+                    f"{features.shape}")
         self.features = features.astype(np.float32, copy=False)
-        n = features.shape[0]
+        return None
+
+    def _coerce_columns(self) -> list[str]:
+        """The per-row columns as arrays of shape [N] (string columns as unicode), or what is wrong with them."""
+        problems: list[str] = []
+        n = self.features.shape[0]
         for key in ("label", "scenario", "source", "is_augmented", "frame_id", "sequence"):
             value = getattr(self, key)
             if value is None:
@@ -95,36 +122,40 @@ class FeatureTable:
                     problems.append(f"key {key!r} must hold strings, got dtype {value.dtype}")
                     continue
             setattr(self, key, value)
-        if problems:
-            return problems
-        if not np.isfinite(self.features).all():
-            problems.append(f"key 'features' holds NaN or inf in {_rows(~np.isfinite(self.features).all(1))}")
+        return problems
+
+    def _coerce_flags(self) -> str | None:
+        """``label`` as int8 0/1 and ``is_augmented`` as bool, or why the first of them cannot be."""
+        n = self.features.shape[0]
         label = np.asarray(self.label)
         if label.dtype.kind not in "biu" or not np.isin(label, (0, 1)).all():
             bad = ~np.isin(label, (0, 1)) if label.dtype.kind in "biuf" else np.ones(n, bool)
             where = f" in {_rows(bad)}" if bad.any() else " (values 0 and 1, but not stored as integers)"
-            problems.append(f"key 'label' must be 0 or 1 (integers), got dtype {label.dtype}{where}")
-            return problems
+            return f"key 'label' must be 0 or 1 (integers), got dtype {label.dtype}{where}"
         self.label = label.astype(np.int8)
         aug = np.asarray(self.is_augmented)
         if aug.dtype.kind not in "bi" or not np.isin(aug, (0, 1)).all():
-            problems.append(f"key 'is_augmented' must be bool, got dtype {aug.dtype}")
-            return problems
+            return f"key 'is_augmented' must be bool, got dtype {aug.dtype}"
         self.is_augmented = aug.astype(bool)
+        return None
+
+    def _row_problems(self) -> list[str]:
+        """Row by row: unique non-empty frame ids, a scenario exactly on positives, originals their own source,
+        variants only of positives."""
+        problems: list[str] = []
         fid, src, scen = self.frame_id, self.source, self.scenario
-        pos = self.label == 1
+        pos, orig = self.label == 1, ~self.is_augmented
         if (fid == "").any():
             problems.append(f"key 'frame_id' is empty in {_rows(fid == '')}")
         _, first, counts = np.unique(fid, return_index=True, return_counts=True)
         if (counts > 1).any():
-            dup = np.zeros(n, bool)
+            dup = np.zeros(self.features.shape[0], bool)
             dup[first[counts > 1]] = True
             problems.append(f"key 'frame_id' must be unique; repeated in {_rows(dup, fid)}")
         if (pos & (scen == "")).any():
             problems.append(f"key 'scenario': positives need a scenario, empty in {_rows(pos & (scen == ''), fid)}")
         if (~pos & (scen != "")).any():
             problems.append(f"key 'scenario': normals must leave it empty, set in {_rows(~pos & (scen != ''), fid)}")
-        orig = ~self.is_augmented
         if (orig & (src != fid)).any():
             differs = _rows(orig & (src != fid), fid)
             problems.append(f"key 'source' must equal 'frame_id' for originals; differs in {differs}")
@@ -133,39 +164,47 @@ class FeatureTable:
                 f"key 'is_augmented': variants exist only for positives (docs/method.md §9); normals in "
                 f"{_rows(self.is_augmented & ~pos, fid)}"
             )
+        return problems
+
+    def _variant_problems(self) -> list[str]:
+        """Each variant's source is an original of the file with the variant's label and scenario."""
+        fid, src, scen = self.frame_id, self.source, self.scenario
+        orig = ~self.is_augmented
         aug_rows = np.flatnonzero(self.is_augmented)
-        if len(aug_rows):
-            by_id = np.flatnonzero(orig)[np.argsort(fid[orig])]  # original rows sorted by frame id
-            at = np.clip(np.searchsorted(fid[by_id], src[aug_rows]), 0, max(len(by_id) - 1, 0))
-            missing = np.ones(len(aug_rows), bool) if not len(by_id) else fid[by_id][at] != src[aug_rows]
-            bad = np.zeros(n, bool)
-            if missing.any():
-                bad[aug_rows[missing]] = True
-                problems.append(
-                    f"key 'source' of variants must name an original frame in the file; unknown in {_rows(bad, fid)}"
-                )
-            else:
-                src_row = by_id[at]
-                bad[aug_rows] = (self.label[src_row] != self.label[aug_rows]) | (scen[src_row] != scen[aug_rows])
-                if bad.any():
-                    rows = _rows(bad, fid)
-                    problems.append(f"variants must carry their source's label and scenario; differ in {rows}")
-        scenarios = np.unique(scen[pos & orig])
+        if not len(aug_rows):
+            return []
+        by_id = np.flatnonzero(orig)[np.argsort(fid[orig])]  # original rows sorted by frame id
+        at = np.clip(np.searchsorted(fid[by_id], src[aug_rows]), 0, max(len(by_id) - 1, 0))
+        missing = np.ones(len(aug_rows), bool) if not len(by_id) else fid[by_id][at] != src[aug_rows]
+        bad = np.zeros(self.features.shape[0], bool)
+        if missing.any():
+            bad[aug_rows[missing]] = True
+            return [f"key 'source' of variants must name an original frame in the file; unknown in {_rows(bad, fid)}"]
+        src_row = by_id[at]
+        bad[aug_rows] = (self.label[src_row] != self.label[aug_rows]) | (scen[src_row] != scen[aug_rows])
+        if bad.any():
+            return [f"variants must carry their source's label and scenario; differ in {_rows(bad, fid)}"]
+        return []
+
+    def _scenario_problems(self, earlier: bool) -> list[str]:
+        """What LOSO needs of the set: scenarios spelt one way, at least two of them (checked only when
+        ``earlier`` found nothing and no spelling clashes), and original normals."""
+        problems: list[str] = []
+        pos, orig = self.label == 1, ~self.is_augmented
+        scenarios = np.unique(self.scenario[pos & orig])
         by_folded: dict[str, list[str]] = {}  # a handful of scenario names
         for name in scenarios.tolist():
             by_folded.setdefault(name.casefold(), []).append(name)
         for spellings in (v for v in by_folded.values() if len(v) > 1):
             problems.append(f"key 'scenario': {', '.join(map(repr, spellings))} differ only in case; spell each "
                             "scenario one way (LOSO would hold them out as separate scenarios)")
-        if not problems and len(scenarios) < 2:
+        if not earlier and not problems and len(scenarios) < 2:
             problems.append(
                 f"key 'scenario': LOSO needs at least two scenarios among original positives, found "
                 f"{scenarios.tolist()}"
             )
         if not (~pos & orig).any():
             problems.append("key 'label': no original normal frames")
-        if not isinstance(self.meta, dict):
-            problems.append(f"key 'meta_json' must hold a JSON object, got {type(self.meta).__name__}")
         return problems
 
     # views --------------------------------------------------------------------------------------
