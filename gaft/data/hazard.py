@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from gaft.data.image_header import ImageHeaderError, image_header
-from gaft.data.manifest import MIN_FRAME_SIDE, ManifestFileError, read_manifest, timestamp_problem
+from gaft.data.manifest import MIN_FRAME_SIDE, Manifest, ManifestFileError, read_manifest, timestamp_problem
 from gaft.data.root import OUTSIDE_ROOT_HINT, RootGuard
 from gaft.errors import UserError
 
@@ -107,99 +107,143 @@ class HazardManifest:
                 duplicate paths or frame ids, missing, truncated or unreadable files, paths outside the root).
         """
         root = Path(root)
-        file = root / MANIFEST_NAME
-        name = str(file)
-        try:
-            manifest = read_manifest(file, REQUIRED_COLUMNS, OPTIONAL_COLUMNS, form=HEADER_FORM)
-        except ManifestFileError as exc:
-            raise ManifestError([ManifestProblem(name, exc.line, exc.reason)]) from exc
-        problems = [ManifestProblem(name, line, message) for line, message in manifest.problems]
-        if not manifest.header_ok:
-            raise ManifestError(problems)
-
-        guard = None if allow_outside_root else RootGuard(root)
+        name = str(root / MANIFEST_NAME)
+        manifest, problems = _read_lines(root / MANIFEST_NAME)
+        checker = _LineChecker(root, manifest.columns, decode, None if allow_outside_root else RootGuard(root))
         rows: list[HazardRow] = []
-        spellings: dict[str, dict[str, int]] = {}  # casefolded scenario → spelling → its first line
-        seen_path: dict[str, int] = {}
-        seen_id: dict[str, int] = {}
-        positive_scenarios: set[str] = set()  # counted on every positive line, even one with other problems
         for entry in manifest.lines:
-            line, get = entry.line, entry.values
-            path, label_text, scenario = get["path"], get["label"], get["scenario"]
-            frame_id = get.get("frame_id") or path
-            stamp = timestamp_problem(get.get("timestamp", ""))
-            if stamp:  # read by gaft detect --evaluate for the event metrics (docs/method.md §14 D2.3)
-                problems.append(ManifestProblem(name, line, stamp))
-            if label_text == "1" and scenario:
-                positive_scenarios.add(scenario)
-                spellings.setdefault(scenario.casefold(), {}).setdefault(scenario, line)
-            ok = True
-            if not path:
-                problems.append(ManifestProblem(name, line, "empty path"))
-                ok = False
-            if label_text not in ("0", "1"):
-                problems.append(ManifestProblem(name, line, f"label must be 0 or 1, got {label_text!r}"))
-                ok = False
-            elif label_text == "1" and not scenario:
-                problems.append(ManifestProblem(name, line, "positive (label 1) without a scenario"))
-                ok = False
-            elif label_text == "0" and scenario:
-                message = f"normal (label 0) has scenario {scenario!r}; leave it empty"
-                problems.append(ManifestProblem(name, line, message))
-                ok = False
-            if path in seen_path:
-                first = seen_path[path]
-                problems.append(ManifestProblem(name, line, f"duplicate path {path!r} (first on line {first})"))
-                ok = False
-            elif path:
-                seen_path[path] = line
-            if frame_id in seen_id:
-                if frame_id != path or "frame_id" in manifest.columns:
-                    problems.append(
-                        ManifestProblem(
-                            name, line, f"duplicate frame_id {frame_id!r} (first on line {seen_id[frame_id]})"
-                        )
-                    )
-                ok = False
-            else:
-                seen_id[frame_id] = line
-            outside = guard.problem(path) if path and guard is not None else None
-            if outside:
-                problems.append(ManifestProblem(name, line, f"path {path!r} leaves the root {root}: {outside}; "
-                                                            f"{OUTSIDE_ROOT_HINT}"))
-                ok = False
-            elif path:
-                image = root / path
-                if not image.is_file():
-                    problems.append(ManifestProblem(name, line, f"file {path!r} not found under {root}"))
-                    ok = False
-                else:
-                    unreadable = _unreadable(image, decode)
-                    if unreadable:
-                        problems.append(ManifestProblem(name, line, f"file {path!r} is not a readable image: "
-                                                                    f"{unreadable}"))
-                        ok = False
-            if ok:
-                rows.append(HazardRow(path, int(label_text), scenario, get.get("sequence", ""), frame_id, line))
-        for spelled in spellings.values():
-            if len(spelled) > 1:
-                (first, first_line), *others = sorted(spelled.items(), key=lambda item: item[1])
-                for other, line in others:
-                    problems.append(ManifestProblem(
-                        name, line, f"scenario {other!r} differs from {first!r} (line {first_line}) only in case; "
-                                    "spell each scenario one way (LOSO would hold them out as two scenarios)"))
-        declared = sorted(positive_scenarios)
-        if len(declared) < 2:
-            problems.append(
-                ManifestProblem(
-                    name, None, f"LOSO needs positives of at least two scenarios, found {declared or 'none'}"
-                )
-            )
-        if not any(r.label == 0 for r in rows) and not problems:
-            problems.append(ManifestProblem(name, None, "no normal frames (label 0)"))
+            row, messages = checker.check(entry.line, entry.values)
+            problems += [ManifestProblem(name, entry.line, message) for message in messages]
+            if row is not None:
+                rows.append(row)
+        problems += [ManifestProblem(name, line, message) for line, message in checker.case_problems()]
+        problems += [ManifestProblem(name, None, message) for message in _set_problems(checker, rows, problems)]
         if problems:
             raise ManifestError(problems)
         return cls(root=root, rows=rows)
+
+
+def _read_lines(file: Path) -> tuple[Manifest, list[ManifestProblem]]:
+    """The manifest as read and the problems of its lines' form (width, encoding); raises
+    :class:`ManifestError` when the file cannot be read or its header lacks what the set needs."""
+    name = str(file)
+    try:
+        manifest = read_manifest(file, REQUIRED_COLUMNS, OPTIONAL_COLUMNS, form=HEADER_FORM)
+    except ManifestFileError as exc:
+        raise ManifestError([ManifestProblem(name, exc.line, exc.reason)]) from exc
+    problems = [ManifestProblem(name, line, message) for line, message in manifest.problems]
+    if not manifest.header_ok:
+        raise ManifestError(problems)
+    return manifest, problems
+
+
+@dataclass
+class _LineChecker:
+    """The checks of one manifest line, given what the lines before it established (the paths and frame
+    ids seen, the scenario spellings); ``guard`` is None when paths may leave the root."""
+
+    root: Path
+    columns: list[str]
+    decode: bool
+    guard: RootGuard | None
+    spellings: dict[str, dict[str, int]] = field(default_factory=dict)  # casefolded scenario → spelling → first line
+    seen_path: dict[str, int] = field(default_factory=dict)
+    seen_id: dict[str, int] = field(default_factory=dict)
+    positive_scenarios: set[str] = field(default_factory=set)  # counted on every positive line, even a bad one
+
+    def check(self, line: int, get: dict[str, str]) -> tuple[HazardRow | None, list[str]]:
+        """The row of line ``line`` (None when a problem leaves it out) and the line's problems, in order.
+
+        A bad timestamp is reported but keeps the row; a frame id repeated only because it defaults to a
+        repeated path leaves the row out without a second message."""
+        path, label_text, scenario = get["path"], get["label"], get["scenario"]
+        frame_id = get.get("frame_id") or path
+        messages: list[str] = []
+        stamp = timestamp_problem(get.get("timestamp", ""))
+        if stamp:  # read by gaft detect --evaluate for the event metrics (docs/method.md §14 D2.3)
+            messages.append(stamp)
+        if label_text == "1" and scenario:
+            self.positive_scenarios.add(scenario)
+            self.spellings.setdefault(scenario.casefold(), {}).setdefault(scenario, line)
+        ok = self._fields_ok(path, label_text, scenario, messages)
+        ok &= self._unique(line, path, frame_id, messages)  # each check runs (and records) whatever the others found
+        ok &= self._file_ok(path, messages)
+        return (HazardRow(path, int(label_text), scenario, get.get("sequence", ""), frame_id, line) if ok else None,
+                messages)
+
+    def _fields_ok(self, path: str, label_text: str, scenario: str, messages: list[str]) -> bool:
+        """A path, a 0/1 label, and a scenario exactly on positives."""
+        ok = True
+        if not path:
+            messages.append("empty path")
+            ok = False
+        if label_text not in ("0", "1"):
+            messages.append(f"label must be 0 or 1, got {label_text!r}")
+            ok = False
+        elif label_text == "1" and not scenario:
+            messages.append("positive (label 1) without a scenario")
+            ok = False
+        elif label_text == "0" and scenario:
+            messages.append(f"normal (label 0) has scenario {scenario!r}; leave it empty")
+            ok = False
+        return ok
+
+    def _unique(self, line: int, path: str, frame_id: str, messages: list[str]) -> bool:
+        """The path and the frame id not seen on an earlier line (the first line of each is remembered)."""
+        ok = True
+        if path in self.seen_path:
+            messages.append(f"duplicate path {path!r} (first on line {self.seen_path[path]})")
+            ok = False
+        elif path:
+            self.seen_path[path] = line
+        if frame_id in self.seen_id:
+            if frame_id != path or "frame_id" in self.columns:
+                messages.append(f"duplicate frame_id {frame_id!r} (first on line {self.seen_id[frame_id]})")
+            ok = False
+        else:
+            self.seen_id[frame_id] = line
+        return ok
+
+    def _file_ok(self, path: str, messages: list[str]) -> bool:
+        """The path inside the root (unless allowed out) and a readable image there."""
+        if not path:
+            return True  # reported as an empty path
+        outside = self.guard.problem(path) if self.guard is not None else None
+        if outside:
+            messages.append(f"path {path!r} leaves the root {self.root}: {outside}; {OUTSIDE_ROOT_HINT}")
+            return False
+        image = self.root / path
+        if not image.is_file():
+            messages.append(f"file {path!r} not found under {self.root}")
+            return False
+        unreadable = _unreadable(image, self.decode)
+        if unreadable:
+            messages.append(f"file {path!r} is not a readable image: {unreadable}")
+            return False
+        return True
+
+    def case_problems(self) -> list[tuple[int, str]]:
+        """``(line, message)`` for every positive scenario spelt another way than on its first line."""
+        problems = []
+        for spelled in self.spellings.values():
+            if len(spelled) > 1:
+                (first, first_line), *others = sorted(spelled.items(), key=lambda item: item[1])
+                problems += [(line, f"scenario {other!r} differs from {first!r} (line {first_line}) only in case; "
+                                    "spell each scenario one way (LOSO would hold them out as two scenarios)")
+                             for other, line in others]
+        return problems
+
+
+def _set_problems(checker: _LineChecker, rows: list[HazardRow], problems: list[ManifestProblem]) -> list[str]:
+    """What LOSO needs of the whole set: positives of two scenarios, and normals (asked only of a manifest
+    with no other problem, ``problems`` being those found so far)."""
+    declared = sorted(checker.positive_scenarios)
+    found = []
+    if len(declared) < 2:
+        found.append(f"LOSO needs positives of at least two scenarios, found {declared or 'none'}")
+    if not any(r.label == 0 for r in rows) and not problems and not found:
+        found.append("no normal frames (label 0)")
+    return found
 
 
 def _unreadable(path: Path, decode: bool) -> str | None:
