@@ -164,9 +164,10 @@ def test_ablation_entries_and_reuse_of_stage1(tmp_path):
 @pytest.mark.parametrize(
     ("change", "message"),
     [
-        (lambda r: r.update(colour="red"), "unknown key(s) colour"),
+        (lambda r: r.update(colour="red"), "t.yaml: Option 'colour' is not accepted"),
         (lambda r: r["methods"][0].pop("probe"), "a frozen entry needs 'probe'"),
-        (lambda r: r["methods"][0].update(kind="magic"), "methods[0].kind: expected one of frozen, gaft"),
+        (lambda r: r["methods"][0].update(kind="magic"),
+         "methods[0].kind: Expected a typing.Literal['frozen', 'gaft', 'supervised']"),
         (lambda r: r["methods"][1].update(config="x.yaml"), "'config' does not apply to a gaft entry"),
         (lambda r: r["methods"].append(dict(r["methods"][0])), "frozen_rollout appear twice"),
         (lambda r: r.update(seeds=[1, 1]), "seeds must be distinct"),
@@ -176,10 +177,11 @@ def test_ablation_entries_and_reuse_of_stage1(tmp_path):
         (lambda r: r["data"].pop("traversal"), "data.traversal"),
         (lambda r: r["protocol"].update(colour=1), "protocol: unknown protocol key(s) ['colour']"),
         (lambda r: r["protocol"].update(beta=-1.0), "protocol.beta must be a positive number"),
-        (lambda r: r["overrides"].update(fit={}), "overrides: unknown key(s) fit"),
+        (lambda r: r["overrides"].update(fit={}), "overrides: Unexpected keys: {'fit'}"),
         (lambda r: r["methods"][1].update(stage1_overrides=["--trainer.max_epochs", 1]),
-         "methods[1].stage1_overrides: expected a mapping, got list"),
-        (lambda r: r.update(args={}), "unknown key(s) args"),  # the command-line lists of earlier study files
+         "methods[1].stage1_overrides: Expected a <class 'dict'>, got list"),
+        # the command-line lists of earlier study files; an empty mapping is refused too
+        (lambda r: r.update(args={}), "t.yaml: Option 'args' is not accepted"),
     ],
 )
 def test_bad_study_files_name_the_key(tmp_path, change, message):
@@ -227,7 +229,7 @@ def test_command_line_reads_the_study_file_and_overrides_it(tmp_path, capsys):
     raw["methods"][0]["colour"] = "red"
     file.write_text(yaml.safe_dump(raw))
     assert main(["study", "--config", str(file), "--dry_run"]) == 2
-    assert f"gaft study: {file}: methods[0]: unknown key(s) colour" in capsys.readouterr().err
+    assert f"gaft study: {file}: methods[0]: Option 'colour' is not accepted" in capsys.readouterr().err
 
 
 # a tiny study end to end --------------------------------------------------------------------------

@@ -55,7 +55,6 @@ the study's ``overrides`` of its kind, the entry's own. Config paths are relativ
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -65,16 +64,19 @@ from typing import Any
 import yaml
 
 from gaft.config_files import resolve_config
-from gaft.errors import UserError
 from gaft.evaluation.protocol import ProtocolConfig, ProtocolError
+from gaft.pipelines.study.spec import KINDS, Entry, ReportSettings, StudyError, StudyFile, read_study_file
+from gaft.pipelines.study.values import merge, nest
 
-KINDS = ("frozen", "gaft", "supervised")
+__all__ = ["KINDS", "RESERVED_IDS", "SHARED_PROTOCOL_KEYS", "SLURM_CLUSTERS", "SLURM_DEFAULTS", "SLURM_KEYS",
+           "STEP_KINDS", "Method", "ReportSettings", "Study", "StudyError", "load_study", "merge", "missing_files",
+           "nest", "parse_study", "select_methods"]
+
 STEP_KINDS = ("stage1", "probe", "supervised")
 # the protocol settings every evaluation of a study receives, whether the study file gives them or not
 SHARED_PROTOCOL_KEYS = ("repetitions", "seed", "folds")
 RESERVED_IDS = ("cache", "logs", "report")
 
-_TOP_KEYS = {"name", "out", "data", "backbone", "seeds", "protocol", "report", "overrides", "slurm", "methods"}
 # what a job asks the scheduler for: key → (expected type, meaning); the first six are submitit's own names
 SLURM_KEYS: dict[str, tuple[type | tuple[type, ...], str]] = {
     "timeout_min": (int, "time limit of a job, minutes"),
@@ -94,61 +96,13 @@ SLURM_KEYS: dict[str, tuple[type | tuple[type, ...], str]] = {
 }
 SLURM_DEFAULTS = {"timeout_min": 240, "gpus_per_node": 1}
 SLURM_CLUSTERS = ("slurm", "local")
-_ENTRY_KEYS = {"name", "id", "kind", "stage1", "stage1_of", "stage1_overrides", "probe", "probe_overrides",
-               "config", "overrides", "group", "setting", "seeds"}
+# the keys each kind of entry needs, and those that do not apply to it (given: not None)
 _ENTRY_NEEDS = {"frozen": ("probe",), "gaft": ("probe",), "supervised": ("config",)}
 _ENTRY_FORBIDS = {
     "frozen": ("stage1", "stage1_of", "stage1_overrides", "config", "overrides"),
     "gaft": ("config", "overrides"),
     "supervised": ("stage1", "stage1_of", "stage1_overrides", "probe", "probe_overrides", "group", "setting"),
 }
-
-
-class StudyError(UserError, ValueError):
-    """A study file is malformed, or a study folder holds a study with other settings."""
-
-
-# nested values ------------------------------------------------------------------------------------
-
-
-def nest(values: Mapping[str, Any]) -> dict[str, Any]:
-    """Dotted keys as paths (``{"a.b": 1}`` → ``{"a": {"b": 1}}``), merged with nested ones, recursively."""
-    out: dict[str, Any] = {}
-    for key, value in values.items():
-        value = nest(value) if isinstance(value, Mapping) else value
-        *parents, leaf = str(key).split(".")
-        node = out
-        for part in parents:
-            if not isinstance(node.get(part), dict):
-                node[part] = {}
-            node = node[part]
-        node[leaf] = merge(node[leaf], value) if isinstance(node.get(leaf), dict) and isinstance(value, dict) \
-            else value
-    return out
-
-
-def merge(*layers: Mapping[str, Any]) -> dict[str, Any]:
-    """Deep merge of nested mappings, later layers winning; a non-mapping value replaces what was there."""
-    out: dict[str, Any] = {}
-    for layer in layers:
-        for key, value in layer.items():
-            if isinstance(value, Mapping) and isinstance(out.get(key), dict):
-                out[key] = merge(out[key], value)
-            else:
-                out[key] = json.loads(json.dumps(value)) if isinstance(value, Mapping | list) else value
-    return out
-
-
-# the study file ----------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class ReportSettings:
-    """Arguments of :func:`gaft.evaluation.report.build_report`."""
-
-    reference: str = "gaft_qkv_mlp"
-    draws: int = 10_000
-    seed: int = 0
 
 
 @dataclass(frozen=True)
@@ -218,18 +172,20 @@ class Study:
         raise KeyError(entry_id)
 
 
+# checks the types cannot make -----------------------------------------------------------------------
+
+
 def _seeds(value: Any, where: str) -> tuple[int, ...]:
-    if isinstance(value, bool):
-        raise StudyError(f"{where}: expected a number of seeds or a list of seeds, got {value!r}")
-    if isinstance(value, int):
+    """A count (0..N-1), a list of distinct non-negative seeds, or the same as text ("3", "0,4")."""
+    if isinstance(value, str):
+        try:
+            value = yaml.safe_load(value) if "," not in value else [int(s) for s in value.split(",")]
+        except ValueError as err:
+            raise StudyError(f"{where}: expected a count or comma-separated seeds, got {value!r}") from err
+    if isinstance(value, int) and not isinstance(value, bool):
         if value < 1:
             raise StudyError(f"{where}: expected at least 1 seed, got {value}")
         return tuple(range(value))
-    if isinstance(value, str):
-        try:
-            return _seeds(yaml.safe_load(value) if "," not in value else [int(s) for s in value.split(",")], where)
-        except ValueError as err:
-            raise StudyError(f"{where}: expected a count or comma-separated seeds, got {value!r}") from err
     if isinstance(value, list) and value and all(isinstance(s, int) and not isinstance(s, bool) for s in value):
         if len(set(value)) != len(value) or min(value) < 0:
             raise StudyError(f"{where}: seeds must be distinct non-negative integers, got {value}")
@@ -237,35 +193,12 @@ def _seeds(value: Any, where: str) -> tuple[int, ...]:
     raise StudyError(f"{where}: expected a number of seeds or a list of seeds, got {value!r}")
 
 
-def _paths(value: Any, where: str) -> tuple[str, ...]:
-    """Config files, each resolved by name (``configs/...`` also from an installed package)."""
-    if value is None:
-        return ()
-    if isinstance(value, str):
-        return (resolve_config(value),)
-    if not isinstance(value, list) or not all(isinstance(v, str) and v for v in value):
-        raise StudyError(f"{where}: expected a config file or a list of config files, got {value!r}")
-    return tuple(resolve_config(v) for v in value)
-
-
-def _mapping(value: Any, where: str, known: set[str] | None = None) -> dict[str, Any]:
-    if value is None:
-        return {}
-    if not isinstance(value, Mapping):
-        raise StudyError(f"{where}: expected a mapping, got {type(value).__name__}")
-    unknown = sorted(set(value) - known) if known is not None else []
-    if unknown:
-        raise StudyError(f"{where}: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
-    return dict(value)
-
-
-def _values(value: Any, where: str) -> dict[str, Any]:
+def _values(value: dict[str, Any] | None, where: str) -> dict[str, Any]:
     """An overrides mapping: nested config keys of one step, dotted keys expanded."""
-    values = _mapping(value, where)
-    bad = [k for k in values if not isinstance(k, str) or not k or k.startswith("-")]
+    bad = [k for k in value or {} if not k or k.startswith("-")]
     if bad:
         raise StudyError(f"{where}: expected config keys (e.g. trainer: {{max_epochs: 2}}), got {bad[0]!r}")
-    return nest(values)
+    return nest(value or {})
 
 
 def _int(value: Any, where: str, minimum: int) -> int:
@@ -274,9 +207,9 @@ def _int(value: Any, where: str, minimum: int) -> int:
     return value
 
 
-def _protocol(value: Any, source: str) -> dict[str, Any]:
+def _protocol(value: dict[str, Any] | None, source: str) -> dict[str, Any]:
     """The study's protocol values, checked by :meth:`ProtocolConfig.coerce`; the shared keys always set."""
-    given = nest(_mapping(value, f"{source}: protocol"))
+    given = nest(value or {})
     defaults = ProtocolConfig()
     minimum = {"repetitions": 1, "seed": 0, "folds": 2}
     shared = {key: _int(given.get(key, getattr(defaults, key)), f"{source}: protocol.{key}", minimum[key])
@@ -289,8 +222,13 @@ def _protocol(value: Any, source: str) -> dict[str, Any]:
     return protocol
 
 
-def _resources(value: Any, where: str) -> dict[str, Any]:
-    given = _mapping(value, where, set(SLURM_KEYS))
+def _resources(given: Any, where: str) -> dict[str, Any]:
+    """One kind's job resources, each key checked against :data:`SLURM_KEYS` (its type and meaning)."""
+    if not isinstance(given, Mapping):
+        raise StudyError(f"{where}: expected a mapping, got {type(given).__name__}")
+    unknown = sorted(set(given) - set(SLURM_KEYS))
+    if unknown:
+        raise StudyError(f"{where}: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(SLURM_KEYS))}")
     for key, item in given.items():
         kind, meaning = SLURM_KEYS[key]
         if kind is int or kind == (int, float):
@@ -303,93 +241,58 @@ def _resources(value: Any, where: str) -> dict[str, Any]:
             ok, what = isinstance(item, kind), "text" if kind is str else "a mapping of sbatch options"
         if not ok:
             raise StudyError(f"{where}.{key}: expected {what} ({meaning}), got {item!r}")
-    return given
+    return dict(given)
 
 
-def _slurm(value: Any, source: str) -> tuple[dict[str, dict[str, Any]], str | None]:
+def _slurm(value: dict[str, Any] | None, source: str) -> tuple[dict[str, dict[str, Any]], str | None]:
     """The ``slurm`` section: per step kind, the common values with the kind's own over them; the cluster."""
     where = f"{source}: slurm"
-    raw = nest(_mapping(value, where, set(SLURM_KEYS) | set(STEP_KINDS) | {"cluster"}))
+    raw = nest(value or {})
     cluster = raw.pop("cluster", None)
     if cluster is not None and cluster not in SLURM_CLUSTERS:
         raise StudyError(f"{where}.cluster: expected one of {', '.join(SLURM_CLUSTERS)}, got {cluster!r}")
     common = _resources({k: v for k, v in raw.items() if k not in STEP_KINDS}, where)
-    per_kind = {kind: merge(common, _resources(raw.get(kind), f"{where}.{kind}")) for kind in STEP_KINDS}
+    per_kind = {kind: merge(common, _resources(raw.get(kind) or {}, f"{where}.{kind}")) for kind in STEP_KINDS}
     return per_kind, cluster
 
 
-def _entry_id(name: str, group: str | None, setting: str | None) -> str:
-    return name if group is None else f"{name}-{group}-{setting}"
-
-
-def _method(raw: Any, where: str) -> Method:
-    if not isinstance(raw, Mapping):
-        raise StudyError(f"{where}: expected a mapping with name and kind, got {raw!r}")
-    _mapping(raw, where, _ENTRY_KEYS)
-    name, kind = raw.get("name"), raw.get("kind")
-    if not isinstance(name, str) or not name:
-        raise StudyError(f"{where}.name: expected the method name (e.g. gaft_qkv), got {name!r}")
-    if kind not in KINDS:
-        raise StudyError(f"{where}.kind: expected one of {', '.join(KINDS)}, got {kind!r}")
-    for key in _ENTRY_NEEDS[kind]:
-        if not raw.get(key):
-            raise StudyError(f"{where}: a {kind} entry needs {key!r}")
-    for key in _ENTRY_FORBIDS[kind]:
-        if key in raw:
-            raise StudyError(f"{where}: {key!r} does not apply to a {kind} entry")
-    if kind == "gaft" and bool(raw.get("stage1")) == bool(raw.get("stage1_of")):
+def _method(entry: Entry, where: str) -> Method:
+    """An entry with the keys its kind needs and none it forbids, resolved (config paths, id, overrides)."""
+    for key in _ENTRY_NEEDS[entry.kind]:
+        if not getattr(entry, key):
+            raise StudyError(f"{where}: a {entry.kind} entry needs {key!r}")
+    for key in _ENTRY_FORBIDS[entry.kind]:
+        if getattr(entry, key) is not None:
+            raise StudyError(f"{where}: {key!r} does not apply to a {entry.kind} entry")
+    if entry.kind == "gaft" and bool(entry.stage1) == bool(entry.stage1_of):
         raise StudyError(f"{where}: a gaft entry needs either 'stage1' (config files) or 'stage1_of' (an entry id)")
-    for key in ("probe", "config"):
-        if raw.get(key) is not None and not isinstance(raw[key], str):
-            raise StudyError(f"{where}.{key}: expected one config file, got {raw[key]!r}")
-    group, setting = raw.get("group"), raw.get("setting")
-    if (group is None) != (setting is None):
-        raise StudyError(f"{where}: 'group' and 'setting' go together (got {group!r}, {setting!r})")
-    group = None if group is None else str(group)
-    setting = None if setting is None else str(setting)
-    entry_id = str(raw.get("id") or _entry_id(name, group, setting))
+    if (entry.group is None) != (entry.setting is None):
+        raise StudyError(f"{where}: 'group' and 'setting' go together (got {entry.group!r}, {entry.setting!r})")
+    group = None if entry.group is None else str(entry.group)
+    setting = None if entry.setting is None else str(entry.setting)
+    entry_id = entry.id or (entry.name if group is None else f"{entry.name}-{group}-{setting}")
     if "/" in entry_id or entry_id.startswith(".") or entry_id in RESERVED_IDS:
         raise StudyError(f"{where}.id: {entry_id!r} cannot name a folder of the study (no '/', not cache/logs/report)")
+    stage1 = [entry.stage1] if isinstance(entry.stage1, str) else entry.stage1 or []
     return Method(
-        name=name,
-        kind=kind,
+        name=entry.name,
+        kind=entry.kind,
         id=entry_id,
-        probe=None if raw.get("probe") is None else resolve_config(raw["probe"]),
-        probe_overrides=_values(raw.get("probe_overrides"), f"{where}.probe_overrides"),
-        stage1=_paths(raw.get("stage1"), f"{where}.stage1"),
-        stage1_overrides=_values(raw.get("stage1_overrides"), f"{where}.stage1_overrides"),
-        stage1_of=raw.get("stage1_of"),
-        config=None if raw.get("config") is None else resolve_config(raw["config"]),
-        overrides=_values(raw.get("overrides"), f"{where}.overrides"),
+        probe=None if entry.probe is None else resolve_config(entry.probe),
+        probe_overrides=_values(entry.probe_overrides, f"{where}.probe_overrides"),
+        stage1=tuple(resolve_config(path) for path in stage1),  # ``configs/...`` also from an installed package
+        stage1_overrides=_values(entry.stage1_overrides, f"{where}.stage1_overrides"),
+        stage1_of=entry.stage1_of,
+        config=None if entry.config is None else resolve_config(entry.config),
+        overrides=_values(entry.overrides, f"{where}.overrides"),
         group=group,
         setting=setting,
-        seeds=None if raw.get("seeds") is None else _seeds(raw["seeds"], f"{where}.seeds"),
+        seeds=None if entry.seeds is None else _seeds(entry.seeds, f"{where}.seeds"),
     )
 
 
-def parse_study(raw: Any, source: str = "<study>", overrides: Mapping[str, Any] | None = None) -> Study:
-    """Check and resolve a study mapping (the content of a study file).
-
-    ``overrides`` are merged over it, nested or by dotted key (``{"data.hazard": DIR}``, ``{"protocol":
-    {"repetitions": 3}}``, ``{"seeds": "0,4"}``), as the command line gives them; ``None`` values are ignored.
-    """
-    if not isinstance(raw, Mapping):
-        raise StudyError(f"{source}: expected a mapping at the top level")
-    given = {k: v for k, v in (overrides or {}).items() if v is not None}
-    raw = merge(nest(raw), nest(given))
-    _mapping(raw, source, _TOP_KEYS)
-    data = _mapping(raw.get("data"), f"{source}: data", {"traversal", "hazard"})
-    backbone = _mapping(raw.get("backbone"), f"{source}: backbone", {"name", "weights"})
-    report = _mapping(raw.get("report"), f"{source}: report", set(ReportSettings.__dataclass_fields__))
-    step_overrides = _mapping(raw.get("overrides"), f"{source}: overrides", set(STEP_KINDS))
-    if not data.get("hazard"):
-        raise StudyError(f"{source}: data.hazard (the hazard set folder) is required")
-    if not raw.get("out"):
-        raise StudyError(f"{source}: 'out' (the study folder) is required")
-    raw_methods = raw.get("methods")
-    if not isinstance(raw_methods, list) or not raw_methods:
-        raise StudyError(f"{source}: 'methods' must be a non-empty list of entries")
-    methods = tuple(_method(m, f"{source}: methods[{i}]") for i, m in enumerate(raw_methods))
+def _check_entries(methods: tuple[Method, ...], spec: StudyFile, source: str) -> None:
+    """What involves several entries: distinct ids, ``stage1_of`` references, the Stage 1 set of gaft entries."""
     ids = [m.id for m in methods]
     duplicates = sorted({i for i in ids if ids.count(i) > 1})
     if duplicates:
@@ -401,25 +304,39 @@ def parse_study(raw: Any, source: str = "<study>", overrides: Mapping[str, Any] 
             if target is None or target.kind != "gaft" or target.stage1_of is not None:
                 raise StudyError(f"{source}: methods[{i}].stage1_of: {m.stage1_of!r} must be the id of a gaft "
                                  "entry with its own stage1")
-    if any(m.kind == "gaft" for m in methods) and not data.get("traversal"):
+    if any(m.kind == "gaft" for m in methods) and not spec.data.traversal:
         raise StudyError(f"{source}: data.traversal (the Stage 1 RGB-D set) is required by gaft entries")
-    slurm, cluster = _slurm(raw.get("slurm"), source)
-    defaults = ReportSettings()
-    rep = ReportSettings(
-        reference=str(report.get("reference", defaults.reference)),
-        draws=_int(report.get("draws", defaults.draws), f"{source}: report.draws", 1),
-        seed=_int(report.get("seed", defaults.seed), f"{source}: report.seed", 0),
-    )
+
+
+# reading a study ---------------------------------------------------------------------------------------
+
+
+def parse_study(raw: Any, source: str = "<study>", overrides: Mapping[str, Any] | None = None) -> Study:
+    """Check and resolve a study mapping (the content of a study file).
+
+    ``overrides`` are given over it by dotted key as command-line flags (``{"data.hazard": DIR}``,
+    ``{"protocol.repetitions": 3}``, ``{"seeds": "0,4"}``) to the same jsonargparse parser; ``None`` values
+    are ignored.
+    """
+    spec, entries = read_study_file(raw, source, overrides)
+    if not spec.data.hazard:
+        raise StudyError(f"{source}: data.hazard (the hazard set folder) is required")
+    if not spec.out:
+        raise StudyError(f"{source}: 'out' (the study folder) is required")
+    methods = tuple(_method(entry, f"{source}: methods[{i}]") for i, entry in enumerate(entries))
+    _check_entries(methods, spec, source)
+    slurm, cluster = _slurm(spec.slurm, source)
+    step_overrides = spec.overrides or {}
     return Study(
-        name=str(raw.get("name") or Path(source).stem),
-        out=Path(raw["out"]),
-        traversal=None if not data.get("traversal") else str(data["traversal"]),
-        hazard=str(data["hazard"]),
-        backbone_name=backbone.get("name"),
-        backbone_weights=None if backbone.get("weights") is None else str(backbone["weights"]),
-        seeds=_seeds(raw.get("seeds", 1), f"{source}: seeds"),
-        protocol=_protocol(raw.get("protocol"), source),
-        report=rep,
+        name=spec.name or Path(source).stem,
+        out=Path(spec.out),
+        traversal=spec.data.traversal or None,
+        hazard=spec.data.hazard,
+        backbone_name=spec.backbone.name,
+        backbone_weights=spec.backbone.weights,
+        seeds=_seeds(spec.seeds, f"{source}: seeds"),
+        protocol=_protocol(spec.protocol, source),
+        report=spec.report,
         methods=methods,
         overrides={kind: _values(step_overrides.get(kind), f"{source}: overrides.{kind}") for kind in STEP_KINDS},
         source=source,
