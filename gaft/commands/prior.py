@@ -19,7 +19,7 @@ HELP = "compute the geometric prior M* (and W_valid) of every frame of an RGB-D 
 
 
 def add_arguments(parser) -> None:
-    from gaft.data.frame_prior import compute_priors
+    from gaft.data.prior_job import compute_priors
     from gaft.priors.variants import GeometricPrior
 
     parser.add_argument("--data", required=True, help="traversal set folder (holds manifest.csv)")
@@ -37,7 +37,7 @@ def _fail(message: str) -> int:
 def run(cfg) -> int:
     from pathlib import Path
 
-    from gaft.data.frame_prior import NothingProducedError, PriorCacheError, compute_priors
+    from gaft.data.prior_job import NothingProducedError, PriorCacheError, compute_priors
     from gaft.data.rgbd import DatasetError
 
     try:

@@ -39,7 +39,8 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, default_collate
 
-from gaft.data.frame_prior import UNEXPECTED, compute_frame_prior, input_change
+from gaft.data.failures import UNEXPECTED
+from gaft.data.frame_prior import compute_frame_prior, input_change
 from gaft.data.preprocess import normalize_rgb, preprocess
 from gaft.data.rgbd import MANIFEST, DatasetError, FrameError, TraversalSet
 from gaft.priors.cache import (

@@ -15,10 +15,10 @@ from stage1_fixtures import make_traversal
 
 from gaft.cli import main
 from gaft.data.forent_datamodule import ForEntDataModule
-from gaft.data.frame_prior import NothingProducedError, PriorCacheError, compute_priors
 from gaft.data.hazard import HazardManifest, ManifestError
 from gaft.data.hazard_datamodule import HazardDataModule
 from gaft.data.index import index_folder
+from gaft.data.prior_job import NothingProducedError, PriorCacheError, compute_priors
 from gaft.data.rgbd import DatasetError, TraversalSet, load_camera, read_depth
 from gaft.io import atomic_write
 from gaft.priors import Proximity
