@@ -41,16 +41,22 @@ Each entry of ``methods`` is one method (or one method under an ablation setting
     setting: "8"
     seeds: [0, 1]                   # default: the study's
 
-``slurm`` holds what each job of a step kind asks for (:data:`SLURM_KEYS`): the common values, then those of
-``stage1``, ``probe`` or ``supervised`` over them, then the defaults (:data:`SLURM_DEFAULTS`) for what neither
-gives; ``cluster`` picks submitit's executor (``slurm``, or ``local``: jobs as local processes;
-default: SLURM where ``srun`` exists). These settings do not bind the study folder: a rerun may change them.
+``slurm`` holds what each job of a step kind asks for (:mod:`~gaft.pipelines.study.resources`): the common
+values, then those of ``stage1``, ``probe`` or ``supervised`` over them, then the defaults
+(:data:`SLURM_DEFAULTS`) for what neither gives; ``cluster`` picks submitit's executor (``slurm``, or
+``local``: jobs as local processes; default: SLURM where ``srun`` exists). These settings do not bind the
+study folder: a rerun may change them.
 
 Overrides are nested mappings of the step's own config keys (``model: {backbone: {img_size: 42}}``); plain
 keys merge into ``class_path``/``init_args`` groups as they do on the command line, and a dotted key is a
 path (``trainer.max_epochs: 2`` is ``trainer: {max_epochs: 2}``). A step's values are, in this order of
 precedence from lowest: what the study sets itself (data root, backbone, output folders, protocol, seed),
 the study's ``overrides`` of its kind, the entry's own. Config paths are relative to the working directory.
+
+The keys and their types are the dataclasses of :mod:`~gaft.pipelines.study.spec`, read by jsonargparse as
+every command's options are (a wrong type or an unknown key is its refusal, one line naming the file and the
+key); this module checks what types cannot say (the keys each kind needs or forbids, entry ids and their
+``stage1_of`` references, the protocol's ranges) and resolves the result into a :class:`Study`.
 """
 
 from __future__ import annotations
@@ -65,37 +71,26 @@ import yaml
 
 from gaft.config_files import resolve_config
 from gaft.evaluation.protocol import ProtocolConfig, ProtocolError
-from gaft.pipelines.study.spec import KINDS, Entry, ReportSettings, StudyError, StudyFile, read_study_file
+from gaft.pipelines.study.resources import SLURM_CLUSTERS, SLURM_DEFAULTS, SLURM_KEYS, slurm_section
+from gaft.pipelines.study.spec import (
+    KINDS,
+    STEP_KINDS,
+    Entry,
+    ReportSettings,
+    StudyError,
+    StudyFile,
+    read_study_file,
+)
 from gaft.pipelines.study.values import merge, nest
 
 __all__ = ["KINDS", "RESERVED_IDS", "SHARED_PROTOCOL_KEYS", "SLURM_CLUSTERS", "SLURM_DEFAULTS", "SLURM_KEYS",
            "STEP_KINDS", "Method", "ReportSettings", "Study", "StudyError", "load_study", "merge", "missing_files",
            "nest", "parse_study", "select_methods"]
 
-STEP_KINDS = ("stage1", "probe", "supervised")
 # the protocol settings every evaluation of a study receives, whether the study file gives them or not
 SHARED_PROTOCOL_KEYS = ("repetitions", "seed", "folds")
 RESERVED_IDS = ("cache", "logs", "report")
 
-# what a job asks the scheduler for: key → (expected type, meaning); the first six are submitit's own names
-SLURM_KEYS: dict[str, tuple[type | tuple[type, ...], str]] = {
-    "timeout_min": (int, "time limit of a job, minutes"),
-    "gpus_per_node": (int, "GPUs of a job on each node"),
-    "cpus_per_task": (int, "CPU cores of each task (torch threads of the step)"),
-    "mem_gb": ((int, float), "memory of a job on each node, GB"),
-    "nodes": (int, "nodes of a job (multi-node Stage 1: with trainer.num_nodes)"),
-    "tasks_per_node": (int, "tasks (processes) of a job on each node: one per GPU for DDP"),
-    "partition": (str, "SLURM partition"),
-    "account": (str, "SLURM account"),
-    "qos": (str, "SLURM quality of service"),
-    "constraint": (str, "SLURM node features (--constraint)"),
-    "exclude": (str, "SLURM nodes to leave out"),
-    "array_parallelism": (int, "jobs of one array that run at once"),
-    "setup": (list, "shell lines run before the step (module load ..., source venv)"),
-    "additional_parameters": (dict, "more sbatch options, by name ({mail-type: END})"),
-}
-SLURM_DEFAULTS = {"timeout_min": 240, "gpus_per_node": 1}
-SLURM_CLUSTERS = ("slurm", "local")
 # the keys each kind of entry needs, and those that do not apply to it (given: not None)
 _ENTRY_NEEDS = {"frozen": ("probe",), "gaft": ("probe",), "supervised": ("config",)}
 _ENTRY_FORBIDS = {
@@ -222,40 +217,6 @@ def _protocol(value: dict[str, Any] | None, source: str) -> dict[str, Any]:
     return protocol
 
 
-def _resources(given: Any, where: str) -> dict[str, Any]:
-    """One kind's job resources, each key checked against :data:`SLURM_KEYS` (its type and meaning)."""
-    if not isinstance(given, Mapping):
-        raise StudyError(f"{where}: expected a mapping, got {type(given).__name__}")
-    unknown = sorted(set(given) - set(SLURM_KEYS))
-    if unknown:
-        raise StudyError(f"{where}: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(SLURM_KEYS))}")
-    for key, item in given.items():
-        kind, meaning = SLURM_KEYS[key]
-        if kind is int or kind == (int, float):
-            low = 0 if key == "gpus_per_node" else 1
-            ok = not isinstance(item, bool) and isinstance(item, kind) and item >= low
-            what = f"{'an integer' if kind is int else 'a number'} >= {low}"
-        elif kind is list:
-            ok, what = isinstance(item, list) and all(isinstance(line, str) for line in item), "a list of shell lines"
-        else:
-            ok, what = isinstance(item, kind), "text" if kind is str else "a mapping of sbatch options"
-        if not ok:
-            raise StudyError(f"{where}.{key}: expected {what} ({meaning}), got {item!r}")
-    return dict(given)
-
-
-def _slurm(value: dict[str, Any] | None, source: str) -> tuple[dict[str, dict[str, Any]], str | None]:
-    """The ``slurm`` section: per step kind, the common values with the kind's own over them; the cluster."""
-    where = f"{source}: slurm"
-    raw = nest(value or {})
-    cluster = raw.pop("cluster", None)
-    if cluster is not None and cluster not in SLURM_CLUSTERS:
-        raise StudyError(f"{where}.cluster: expected one of {', '.join(SLURM_CLUSTERS)}, got {cluster!r}")
-    common = _resources({k: v for k, v in raw.items() if k not in STEP_KINDS}, where)
-    per_kind = {kind: merge(common, _resources(raw.get(kind) or {}, f"{where}.{kind}")) for kind in STEP_KINDS}
-    return per_kind, cluster
-
-
 def _method(entry: Entry, where: str) -> Method:
     """An entry with the keys its kind needs and none it forbids, resolved (config paths, id, overrides)."""
     for key in _ENTRY_NEEDS[entry.kind]:
@@ -325,7 +286,7 @@ def parse_study(raw: Any, source: str = "<study>", overrides: Mapping[str, Any] 
         raise StudyError(f"{source}: 'out' (the study folder) is required")
     methods = tuple(_method(entry, f"{source}: methods[{i}]") for i, entry in enumerate(entries))
     _check_entries(methods, spec, source)
-    slurm, cluster = _slurm(spec.slurm, source)
+    slurm, cluster = slurm_section(spec.slurm, source)
     step_overrides = spec.overrides or {}
     return Study(
         name=spec.name or Path(source).stem,

@@ -24,6 +24,7 @@ from jsonargparse.typing import NonNegativeInt, PositiveInt
 from gaft.errors import UserError, config_error
 
 KINDS = ("frozen", "gaft", "supervised")
+STEP_KINDS = ("stage1", "probe", "supervised")  # the kinds of step: keys of ``overrides`` and ``slurm``
 
 
 class StudyError(UserError, ValueError):
