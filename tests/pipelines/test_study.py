@@ -211,6 +211,21 @@ def test_overrides_take_dotted_keys_and_the_entry_wins(tmp_path):
     assert probe.values["model"]["protocol"]["probe"] == {"steps": 50}  # the rest of the study's protocol stays
 
 
+def test_overrides_of_load_study_merge_key_by_key_over_the_file():
+    # nested overrides keep the file's other keys (a flag into a mapping would replace the entry it names)
+    demo = load_study(REPO / "configs/study/demo.yaml", {"overrides": {"stage1": {"trainer": {"max_epochs": 1}}},
+                                                         "protocol.repetitions": 3, "report": {"draws": 50}})
+    assert demo.overrides["stage1"]["trainer"] == {"accelerator": "cpu", "max_epochs": 1}
+    assert demo.overrides["stage1"]["data"] == {"num_workers": 2, "size": 112}
+    assert (demo.repetitions, demo.protocol["folds"], demo.report.draws, demo.report.seed) == (3, 5, 50, 0)
+    with pytest.raises(StudyError, match=r"demo.yaml: report.draws: .*PositiveInt"):
+        load_study(REPO / "configs/study/demo.yaml", {"report.draws": 0})
+    with pytest.raises(StudyError, match=r"demo.yaml: methods\[2\]: Option 'colour' is not accepted"):
+        raw = yaml.safe_load((REPO / "configs/study/demo.yaml").read_text())
+        raw["methods"][2]["colour"] = {}  # an empty mapping under an unknown key is refused too
+        parse_study(raw, str(REPO / "configs/study/demo.yaml"))
+
+
 def test_command_line_reads_the_study_file_and_overrides_it(tmp_path, capsys):
     file = tmp_path / "t.yaml"
     file.write_text(yaml.safe_dump(_raw(tmp_path / "s", tmp_path)))

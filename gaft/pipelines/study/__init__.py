@@ -9,6 +9,9 @@ finished is a file check (:func:`step_state`); :func:`run_study` runs what is mi
 process, then :func:`gaft.evaluation.report.build_report`.
 
 - :mod:`~gaft.pipelines.study.schema`: the study file (:class:`Study`, :class:`Method`, :class:`ReportSettings`);
+- :mod:`~gaft.pipelines.study.spec`: its keys and types as dataclasses, parsed by jsonargparse;
+  :mod:`~gaft.pipelines.study.resources`: its ``slurm`` section; :mod:`~gaft.pipelines.study.values`:
+  nested config values, dotted keys, layers merged;
 - :mod:`~gaft.pipelines.study.plan`: study → steps (pure);
 - :mod:`~gaft.pipelines.study.state`: done / partial / todo, ``study.json``, ``study_log.jsonl``;
 - :mod:`~gaft.pipelines.study.runner`: steps in child processes, then the report;

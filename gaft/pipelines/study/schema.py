@@ -275,9 +275,8 @@ def _check_entries(methods: tuple[Method, ...], spec: StudyFile, source: str) ->
 def parse_study(raw: Any, source: str = "<study>", overrides: Mapping[str, Any] | None = None) -> Study:
     """Check and resolve a study mapping (the content of a study file).
 
-    ``overrides`` are given over it by dotted key as command-line flags (``{"data.hazard": DIR}``,
-    ``{"protocol.repetitions": 3}``, ``{"seeds": "0,4"}``) to the same jsonargparse parser; ``None`` values
-    are ignored.
+    ``overrides`` are merged over it, nested or by dotted key (``{"data.hazard": DIR}``, ``{"protocol":
+    {"repetitions": 3}}``, ``{"seeds": "0,4"}``), as the command line gives them; ``None`` values are ignored.
     """
     spec, entries = read_study_file(raw, source, overrides)
     if not spec.data.hazard:

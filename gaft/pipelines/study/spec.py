@@ -1,18 +1,16 @@
 """The study file as dataclasses, parsed by jsonargparse as every command's options are.
 
 :class:`StudyFile` is the top level of a study file and :class:`Entry` one entry of its ``methods``; their
-fields are the file's keys, their types what each key accepts, their defaults what a file leaves out. The
-same parser reads the file and the command line's dotted overrides over it (``--data.hazard DIR``,
-``--protocol.repetitions 3``, ``--seeds 0,4``), so a wrong type or an unknown key is refused by jsonargparse
-and reported, through :func:`gaft.errors.config_error`, as one line naming the file and the key. Each entry
-is parsed on its own so the message names its index (``methods[2].kind``). What types cannot say (the keys a
+fields are the file's keys, their types what each key accepts, their defaults what a file leaves out. A
+wrong type or an unknown key is refused by jsonargparse and reported, through
+:func:`gaft.errors.config_error`, as one line naming the file and the key; each entry is parsed on its own
+so the message names its index (``methods[2].kind``). What types cannot say (the keys a
 kind of entry needs or forbids, references between entries, the ranges of the protocol and of the ``slurm``
 resources) is checked by :mod:`~gaft.pipelines.study.schema` on the parsed dataclasses.
 """
 
 from __future__ import annotations
 
-import json
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field, is_dataclass
@@ -22,6 +20,7 @@ from typing import Any, Literal, TypedDict, get_type_hints
 from jsonargparse.typing import NonNegativeInt, PositiveInt
 
 from gaft.errors import UserError, config_error
+from gaft.pipelines.study.values import merge, nest
 
 KINDS = ("frozen", "gaft", "supervised")
 STEP_KINDS = ("stage1", "probe", "supervised")  # the kinds of step: keys of ``overrides`` and ``slurm``
@@ -122,16 +121,13 @@ def _located(error: BaseException, where: str) -> StudyError:
     return StudyError(f"{where}{joiner}{message}")
 
 
-def _build(cls: type, raw: Mapping[str, Any], where: str, argv: list[str] | None = None):
-    """``cls`` from ``raw`` (then ``argv``, flags over it) through its jsonargparse parser."""
+def _build(cls: type, raw: Mapping[str, Any], where: str):
+    """``cls`` from ``raw`` through its jsonargparse parser."""
     from jsonargparse import ArgumentError
 
     parser = _parser(cls)
     try:
-        cfg = parser.parse_object(dict(raw))
-        if argv:
-            cfg = parser.parse_args(argv, namespace=cfg)
-        built = cls(**parser.instantiate(cfg).as_dict())
+        built = cls(**parser.instantiate(parser.parse_object(dict(raw))).as_dict())
     except (ArgumentError, ValueError, TypeError) as err:
         raise _located(err, where) from err
     _refuse_unknown(raw, cls, where)
@@ -151,21 +147,17 @@ def _refuse_unknown(raw: Mapping[str, Any], cls: type, where: str, group: str = 
             _refuse_unknown(value, hints[name], where, f"{group}.{name}" if group else name)
 
 
-def flags(overrides: Mapping[str, Any]) -> list[str]:
-    """Overrides by dotted key as command-line flags (``{"data.hazard": "H"}`` → ``--data.hazard H``)."""
-    argv: list[str] = []
-    for key, value in overrides.items():
-        if value is not None:
-            argv += [f"--{key}", value if isinstance(value, str) else json.dumps(value)]
-    return argv
-
-
 def read_study_file(raw: Any, source: str, overrides: Mapping[str, Any] | None = None
                     ) -> tuple[StudyFile, tuple[Entry, ...]]:
-    """The study file and its entries, parsed; ``overrides`` (dotted keys, as flags) over the file."""
+    """The study file and its entries, parsed, with ``overrides`` over the file.
+
+    ``overrides`` (nested, or by dotted key) are merged key by key into the file's values before the parse, as
+    a step's values are layered (:func:`~gaft.pipelines.study.values.merge`): a jsonargparse flag into a
+    mapping would replace the whole entry it names (``overrides.stage1``), not the one key it sets."""
     if not isinstance(raw, Mapping):
         raise StudyError(f"{source}: expected a mapping at the top level")
-    study = _build(StudyFile, raw, source, flags(overrides or {}))
+    given = {key: value for key, value in (overrides or {}).items() if value is not None}
+    study = _build(StudyFile, merge(raw, nest(given)) if given else raw, source)
     if not isinstance(study.methods, list) or not study.methods:
         raise StudyError(f"{source}: 'methods' must be a non-empty list of entries")
     entries = []
