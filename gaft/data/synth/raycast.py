@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from gaft.camera import Camera
-from gaft.data.synth.primitives import prepare
+from gaft.data.synth.primitives import Prepared, prepare
 from gaft.data.synth.scene import BARK, Pose, Scene
 
 F32 = np.float32
@@ -288,77 +288,105 @@ def cast_camera(scene: Scene, cam: Camera, pose: Pose, t0: np.ndarray) -> tuple[
     rays = camera_rays(cam)
     t = t0.copy()
     winners = {}
-    cones, ell = scene.cones, scene.ellipsoids
-    if len(cones):
-        cx, cy, cz, wx, wy, wz, half, a, b = prep.cone_par
-        c = rotate(rot.T, cx - centre[0], cy - centre[1], cz - centre[2])  # [K] each, camera frame
-        rect, zmin = _project_visible(prep.cone_corners, c, prep.cone_reach, cam, pose)
-        w = rotate(rot.T, wx, wy, wz)
-        qw = -(c[0] * w[0] + c[1] * w[1] + c[2] * w[2])  # the camera's coordinate along each axis
-        qq = c[0] * c[0] + c[1] * c[1] + c[2] * c[2]
-        rs = a + b * qw
-        side = np.stack([*w, *c, qw, qw + b * rs, qq - qw * qw - rs * rs, half, 1 + b * b]).astype(F32)  # [11, K]
-        capped = np.stack([qw, qq, half, a, b]).astype(F32)  # [5, K]
-        # Caps can be entered first only by a camera outside the cone's slab. A trunk is a stack of
-        # collinear segments: its inner caps are covered by the neighbouring segment and its ends lie
-        # in the ground or high above the camera, so bark segments never need them.
-        needs_cap = (np.abs(qw) > half) & (cones.material != BARK)
-        found = _Winners()
-        for batch in _batches(rect, zmin):
-            counts, pix = _survivors(t, rect[batch], zmin[batch], cam.width)
-            if not len(pix):
-                continue
-            pwx, pwy, pwz, pcx, pcy, pcz, pqw, kappa, pc, phalf, onepb2 = np.repeat(side[:, batch], counts, axis=1)
-            u, v = np.take(rays[0], pix), np.take(rays[1], pix)
-            dw = u * pwx + v * pwy + pwz
-            qdn = u * pcx + v * pcy + pcz  # minus q·d
-            dd = u * u + v * v + 1
-            A = dd - dw * dw * onepb2
-            B = -qdn - dw * kappa
-            disc = B * B - A * pc
-            good = (disc > 0) & (A > 1e-6)
-            tp = (-B - np.sqrt(np.maximum(disc, 0))) / np.where(good, A, 1)
-            good &= (np.abs(pqw + tp * dw) <= phalf) & (tp > NEAR)
-            tp = np.where(good, tp, np.inf).astype(F32)
-            cap = np.zeros(len(pix), bool)
-            cap_prims = needs_cap[batch]
-            if cap_prims.any():
-                sl = np.flatnonzero(np.repeat(cap_prims, counts))
-                sqw, sqq, shalf, sa, sb = np.repeat(capped[:, batch[cap_prims]], counts[cap_prims], axis=1)
-                dws = np.take(dw, sl)
-                sc = -shalf * np.sign(dws)
-                tc = (sc - sqw) / np.where(dws == 0, 1e-9, dws)
-                rc = sa + sb * sc
-                perp2 = sqq - 2 * tc * np.take(qdn, sl) + tc * tc * np.take(dd, sl) - sc * sc
-                hit_cap = (tc > NEAR) & (perp2 <= rc * rc) & (tc < np.take(tp, sl))
-                cap[sl] = hit_cap
-                tp[sl] = np.where(hit_cap, tc, np.take(tp, sl))
-            found.add(t, pix, np.repeat(batch.astype(np.int32), counts), tp, cap)
-        winners[1] = found
-    if len(ell):
-        ecx, ecy, ecz, cs, sn, rx, ry, rz = prep.ell_par
-        e_cam = rotate(rot.T, ecx - centre[0], ecy - centre[1], ecz - centre[2])
-        rect, zmin = _project_visible(prep.ell_corners, e_cam, prep.ell_reach, cam, pose)
-        zero, one = np.zeros_like(cs), np.ones_like(cs)
-        yaw_t = np.stack([np.stack([cs, sn, zero], 1), np.stack([-sn, cs, zero], 1),
-                          np.stack([zero, zero, one], 1)], 1)  # [M, 3, 3] world → local
-        scale = np.stack([rx, ry, rz], 1)[:, :, None]
-        M = (yaw_t[:, :, :, None] * rot[None, None]).sum(2) / scale  # [M, 3, 3] camera direction → scaled local
-        lo = -(yaw_t * (np.stack([ecx, ecy, ecz], 1) - centre)[:, None, :]).sum(2) / scale[..., 0]
-        par = np.concatenate([M.reshape(-1, 9), lo, (lo * lo).sum(1, keepdims=True) - 1], 1).T.astype(F32)
-        found = _Winners()
-        for batch in _batches(rect, zmin, 2):
-            counts, pix = _survivors(t, rect[batch], zmin[batch], cam.width)
-            if not len(pix):
-                continue
-            m00, m01, m02, m10, m11, m12, m20, m21, m22, lx, ly, lz, pc = np.repeat(par[:, batch], counts, axis=1)
-            u, v = np.take(rays[0], pix), np.take(rays[1], pix)
-            ex, ey, ez = u * m00 + v * m01 + m02, u * m10 + v * m11 + m12, u * m20 + v * m21 + m22
-            A = ex * ex + ey * ey + ez * ez
-            B = lx * ex + ly * ey + lz * ez
-            disc = B * B - A * pc
-            tp = (-B - np.sqrt(np.maximum(disc, 0))) / A
-            tp = np.where((disc > 0) & (tp > NEAR), tp, np.inf).astype(F32)
-            found.add(t, pix, np.repeat(batch.astype(np.int32), counts), tp)
-        winners[2] = found
+    if len(scene.cones):
+        rect, zmin, hits = _cone_pass(prep, scene.cones.material, rot, centre, cam, pose)
+        winners[1] = _zbuffer(t, rect, zmin, 3, cam.width, rays, hits)
+    if len(scene.ellipsoids):
+        rect, zmin, hits = _ellipsoid_pass(prep, rot, centre, cam, pose)
+        winners[2] = _zbuffer(t, rect, zmin, 2, cam.width, rays, hits)
     return t, {k: w for k, f in winners.items() if (w := f.final(t)) is not None}
+
+
+def _zbuffer(t: np.ndarray, rect: np.ndarray, zmin: np.ndarray, n_batches: int, width: int, rays: np.ndarray,
+             hits) -> _Winners:
+    """Z-buffer one primitive kind into ``t`` [N], near to far in batches, culling occluded pairs first.
+
+    ``hits(batch, counts, pix, u, v)`` → (t [P], cap [P] or None) intersects the surviving pairs.
+    """
+    found = _Winners()
+    for batch in _batches(rect, zmin, n_batches):
+        counts, pix = _survivors(t, rect[batch], zmin[batch], width)
+        if not len(pix):
+            continue
+        u, v = np.take(rays[0], pix), np.take(rays[1], pix)
+        tp, cap = hits(batch, counts, pix, u, v)
+        found.add(t, pix, np.repeat(batch.astype(np.int32), counts), tp, cap)
+    return found
+
+
+def _cone_pass(prep: Prepared, material: np.ndarray, rot: np.ndarray, centre: np.ndarray, cam: Camera, pose: Pose):
+    """Camera-frame constants of the capped cones → (rect [K, 4], zmin [K], hits), ``hits`` as in :func:`_zbuffer`."""
+    cx, cy, cz, wx, wy, wz, half, a, b = prep.cone_par
+    c = rotate(rot.T, cx - centre[0], cy - centre[1], cz - centre[2])  # [K] each, camera frame
+    rect, zmin = _project_visible(prep.cone_corners, c, prep.cone_reach, cam, pose)
+    w = rotate(rot.T, wx, wy, wz)
+    qw = -(c[0] * w[0] + c[1] * w[1] + c[2] * w[2])  # the camera's coordinate along each axis
+    qq = c[0] * c[0] + c[1] * c[1] + c[2] * c[2]
+    rs = a + b * qw
+    side = np.stack([*w, *c, qw, qw + b * rs, qq - qw * qw - rs * rs, half, 1 + b * b]).astype(F32)  # [11, K]
+    capped = np.stack([qw, qq, half, a, b]).astype(F32)  # [5, K]
+    # Caps can be entered first only by a camera outside the cone's slab. A trunk is a stack of
+    # collinear segments: its inner caps are covered by the neighbouring segment and its ends lie
+    # in the ground or high above the camera, so bark segments never need them.
+    needs_cap = (np.abs(qw) > half) & (material != BARK)
+
+    def hits(batch, counts, pix, u, v):
+        pwx, pwy, pwz, pcx, pcy, pcz, pqw, kappa, pc, phalf, onepb2 = np.repeat(side[:, batch], counts, axis=1)
+        dw = u * pwx + v * pwy + pwz
+        qdn = u * pcx + v * pcy + pcz  # minus q·d
+        dd = u * u + v * v + 1
+        A = dd - dw * dw * onepb2
+        B = -qdn - dw * kappa
+        disc = B * B - A * pc
+        good = (disc > 0) & (A > 1e-6)
+        tp = (-B - np.sqrt(np.maximum(disc, 0))) / np.where(good, A, 1)
+        good &= (np.abs(pqw + tp * dw) <= phalf) & (tp > NEAR)
+        tp = np.where(good, tp, np.inf).astype(F32)
+        cap = np.zeros(len(pix), bool)
+        cap_prims = needs_cap[batch]
+        if cap_prims.any():
+            _cone_caps(capped[:, batch[cap_prims]], counts, cap_prims, dw, qdn, dd, tp, cap)
+        return tp, cap
+
+    return rect, zmin, hits
+
+
+def _cone_caps(capped: np.ndarray, counts: np.ndarray, cap_prims: np.ndarray, dw: np.ndarray, qdn: np.ndarray,
+               dd: np.ndarray, tp: np.ndarray, cap: np.ndarray) -> None:
+    """Let the facing cap of the cones ``cap_prims`` (of the batch) win where the ray enters through it:
+    updates the side hits ``tp`` [P] and the flags ``cap`` [P] in place. ``capped``: their [5, k] constants."""
+    sl = np.flatnonzero(np.repeat(cap_prims, counts))
+    sqw, sqq, shalf, sa, sb = np.repeat(capped, counts[cap_prims], axis=1)
+    dws = np.take(dw, sl)
+    sc = -shalf * np.sign(dws)
+    tc = (sc - sqw) / np.where(dws == 0, 1e-9, dws)
+    rc = sa + sb * sc
+    perp2 = sqq - 2 * tc * np.take(qdn, sl) + tc * tc * np.take(dd, sl) - sc * sc
+    hit_cap = (tc > NEAR) & (perp2 <= rc * rc) & (tc < np.take(tp, sl))
+    cap[sl] = hit_cap
+    tp[sl] = np.where(hit_cap, tc, np.take(tp, sl))
+
+
+def _ellipsoid_pass(prep: Prepared, rot: np.ndarray, centre: np.ndarray, cam: Camera, pose: Pose):
+    """Camera-frame constants of the yawed ellipsoids → (rect [M, 4], zmin [M], hits), as in :func:`_cone_pass`."""
+    ecx, ecy, ecz, cs, sn, rx, ry, rz = prep.ell_par
+    e_cam = rotate(rot.T, ecx - centre[0], ecy - centre[1], ecz - centre[2])
+    rect, zmin = _project_visible(prep.ell_corners, e_cam, prep.ell_reach, cam, pose)
+    zero, one = np.zeros_like(cs), np.ones_like(cs)
+    yaw_t = np.stack([np.stack([cs, sn, zero], 1), np.stack([-sn, cs, zero], 1),
+                      np.stack([zero, zero, one], 1)], 1)  # [M, 3, 3] world → local
+    scale = np.stack([rx, ry, rz], 1)[:, :, None]
+    M = (yaw_t[:, :, :, None] * rot[None, None]).sum(2) / scale  # [M, 3, 3] camera direction → scaled local
+    lo = -(yaw_t * (np.stack([ecx, ecy, ecz], 1) - centre)[:, None, :]).sum(2) / scale[..., 0]
+    par = np.concatenate([M.reshape(-1, 9), lo, (lo * lo).sum(1, keepdims=True) - 1], 1).T.astype(F32)
+
+    def hits(batch, counts, pix, u, v):
+        m00, m01, m02, m10, m11, m12, m20, m21, m22, lx, ly, lz, pc = np.repeat(par[:, batch], counts, axis=1)
+        ex, ey, ez = u * m00 + v * m01 + m02, u * m10 + v * m11 + m12, u * m20 + v * m21 + m22
+        A = ex * ex + ey * ey + ez * ez
+        B = lx * ex + ly * ey + lz * ez
+        disc = B * B - A * pc
+        tp = (-B - np.sqrt(np.maximum(disc, 0))) / A
+        return np.where((disc > 0) & (tp > NEAR), tp, np.inf).astype(F32), None
+
+    return rect, zmin, hits

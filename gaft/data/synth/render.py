@@ -20,6 +20,8 @@ and spend more CPU than the arithmetic.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import cv2
 import numpy as np
 
@@ -28,9 +30,9 @@ from gaft.data.synth.exposure import grain, tone_lut, vignette
 from gaft.data.synth.materials import CANOPY, MOSS_HI, MOSS_LO, TRAIL
 from gaft.data.synth.primitives import prepare
 from gaft.data.synth.raycast import FAR, camera_rays, cast_camera, check_grid, coarse_rays, ground_hit, rotate, upsample
-from gaft.data.synth.scene import Pose, Scene
+from gaft.data.synth.scene import Pose, Scene, Session
 from gaft.data.synth.shading import shade_cones, shade_ellipsoids
-from gaft.data.synth.sunlight import dapple, shadow_map, sunlit
+from gaft.data.synth.sunlight import ShadowMap, dapple, shadow_map, sunlit
 from gaft.data.synth.textures import textures
 
 F32 = np.float32
@@ -51,23 +53,59 @@ def render(scene: Scene, cam: Camera, pose: Pose, rng: np.random.Generator, shad
     ``kind``: 0 ground or sky, 1 cone primitive, 2 ellipsoid primitive.
     """
     check_grid(cam)
-    tex, ses = textures(), scene.session
-    prep = prepare(scene)
-    H, W, N = cam.height, cam.width, cam.height * cam.width
-    rot = pose.rot.astype(F32)
-    origin = pose.centre.astype(F32)
-    smap = None
-    if shadows and (len(scene.cones) or len(scene.ellipsoids)):
-        smap = getattr(scene, "_shadows", None)
-        if smap is None:  # no map for the sequence: cast one over the 16 m square ahead of the camera
-            fwd = pose.rot[:, 2].astype(F32).copy()
-            fwd[2] = 0
-            fwd /= max(float(np.linalg.norm(fwd)), 1e-6)
-            smap = shadow_map(scene, pose.centre + fwd * 7.0, 8.0, 256)
-    haze = ses.haze_rgb.astype(F32)
-    sun_dir = ses.sun_dir.astype(F32)
+    H, W = cam.height, cam.width
+    ses = scene.session
+    exposure = [F32(ses.exposure * 1024 * ses.tint[i]) for i in range(3)]  # linear → tone-curve units
+    smap = _sequence_shadows(scene, pose) if shadows else None
+    coarse = _coarse_ground(scene, cam, pose, smap)
+    coef_c, const_c = _ground_planes(coarse, ses, cam, exposure)
 
-    # Ground and sky on the coarse grid.
+    # Full-resolution ground depth, then the primitives on top of it. Upsampled fields are [H, W] views.
+    w_up = upsample(coarse.inv_t, cam)
+    ground = w_up > F32(1 / FAR)
+    t_ground = np.where(ground, 1 / np.maximum(w_up, F32(1 / FAR)), F32(np.inf)).astype(F32).ravel()
+    t, winners = cast_camera(scene, cam, pose, t_ground)
+
+    planes = _ground_colour(cam, pose, ground, t_ground, coarse.level, coef_c, const_c)
+    kind = _shade_primitives(scene, cam, pose, winners, smap, planes, exposure)
+    return _develop(planes, cam, rng, bgr), t.reshape(H, W), kind.reshape(H, W)
+
+
+def _sequence_shadows(scene: Scene, pose: Pose) -> ShadowMap | None:
+    """The sequence's sun shadow map, or one cast over the 16 m square ahead of the camera; None without
+    primitives (nothing casts a shadow)."""
+    if not (len(scene.cones) or len(scene.ellipsoids)):
+        return None
+    smap = getattr(scene, "_shadows", None)
+    if smap is None:  # no map for the sequence: cast one over the 16 m square ahead of the camera
+        fwd = pose.rot[:, 2].astype(F32).copy()
+        fwd[2] = 0
+        fwd /= max(float(np.linalg.norm(fwd)), 1e-6)
+        smap = shadow_map(scene, pose.centre + fwd * 7.0, 8.0, 256)
+    return smap
+
+
+class _Coarse(NamedTuple):
+    """Ground and sky fields on the coarse grid, each [h*w] float32 (``hit`` bool)."""
+
+    hit: np.ndarray  # the ray meets the ground within FAR
+    inv_t: np.ndarray  # inverse z-depth of the ground, 0 for sky
+    level: np.ndarray  # mip level of the litter texture
+    sun: np.ndarray  # direct sunlight (n·l, shadow, dapple)
+    amb: np.ndarray  # ambient (sky visibility of the normal)
+    fog: np.ndarray  # haze fraction along the ray
+    moss: np.ndarray  # moss cover
+    trail: np.ndarray  # trail cover
+    leaves: np.ndarray  # canopy texture seen in the ray's direction
+    opening: np.ndarray  # sky seen through the canopy
+    low: np.ndarray  # weight of the haze near the horizon
+
+
+def _coarse_ground(scene: Scene, cam: Camera, pose: Pose, smap: ShadowMap | None) -> _Coarse:
+    """Intersect the coarse grid of rays with the ground and build its smooth fields (see :class:`_Coarse`)."""
+    tex, ses = textures(), scene.session
+    rot, origin = pose.rot.astype(F32), pose.centre.astype(F32)
+    sun_dir = ses.sun_dir.astype(F32)
     cr = coarse_rays(cam)
     Dc = np.stack(rotate(rot, cr[0], cr[1], cr[2]))
     tc = ground_hit(scene.ground, origin, Dc)
@@ -90,20 +128,29 @@ def render(scene: Scene, cam: Camera, pose: Pose, rng: np.random.Generator, shad
     leaves = tex.patches.sample(Dc[0] / dnorm / (elev + 0.35) * 14.0, Dc[1] / dnorm / (elev + 0.35) * 14.0)
     opening = np.clip((leaves - (1.0 - ses.canopy * 0.9)) / 0.15, 0, 1)
     low = np.clip(1 - elev * 4, 0, 1)  # near the horizon the forest fades into haze
-    # The ground's colour is affine in its litter texel (r, g, b): moss and trail mix it with constants and
-    # with its own green and red, then light, fog, vignetting, exposure and white balance scale it and haze
-    # adds to it. All the coefficients are smooth, so they are built on the coarse grid and each pixel costs
-    # a few multiply-adds: plane_i = Σ_c coef_ic · litter_c + const_i. Sky cells have zero coefficients and
-    # the sky as constant (its edge blends over one cell). Planes hold tone-curve units.
-    sun_rgb, amb_rgb = ses.sun_rgb.astype(F32), ses.ambient_rgb.astype(F32)
-    exposure = [F32(ses.exposure * 1024 * ses.tint[i]) for i in range(3)]  # linear → tone-curve units
-    vig_c = vignette(cam, coarse=True)
     amb_c = 0.55 + 0.45 * nc[2]
+    inv_t = np.where(hit, 1 / ttc, 0)
+    return _Coarse(hit, inv_t, level, sun_c, amb_c, fog_c, moss_c, trail_c, leaves, opening, low)
+
+
+def _ground_planes(g: _Coarse, ses: Session, cam: Camera, exposure: list) -> tuple[list[dict], list[np.ndarray]]:
+    """Per channel, the coarse coefficients of the ground colour on its litter texel → (coef_c, const_c).
+
+    The ground's colour is affine in its litter texel (r, g, b): moss and trail mix it with constants and
+    with its own green and red, then light, fog, vignetting, exposure and white balance scale it and haze
+    adds to it. All the coefficients are smooth, so they are built on the coarse grid and each pixel costs
+    a few multiply-adds: plane_i = Σ_c coef_ic · litter_c + const_i. Sky cells have zero coefficients and
+    the sky as constant (its edge blends over one cell). Planes hold tone-curve units.
+    """
+    haze = ses.haze_rgb.astype(F32)
+    sun_rgb, amb_rgb = ses.sun_rgb.astype(F32), ses.ambient_rgb.astype(F32)
+    vig_c = vignette(cam, coarse=True)
+    hit, leaves, opening, low, moss_c, trail_c = g.hit, g.leaves, g.opening, g.low, g.moss, g.trail
     coef_c, const_c = [], []  # per channel: {litter channel: [h*w]}, [h*w]
     for i in range(3):
         sky = (CANOPY[i] * (0.6 + leaves) * (1 - opening) + F32(ses.sky_rgb[i]) * opening) * (1 - low) + haze[i] * low
         scale = vig_c * exposure[i]
-        gain = np.where(hit, (sun_rgb[i] * sun_c + amb_rgb[i] * amb_c) * (1 - fog_c), 0) * scale
+        gain = np.where(hit, (sun_rgb[i] * g.sun + amb_rgb[i] * g.amb) * (1 - g.fog), 0) * scale
         # col = litter_i + moss·(MOSS_LO + ΔMOSS·2.5·litter_g − litter_i), then
         # col += trail·(TRAIL·(0.7 + 2.4·litter_r) − col), then col·gain + haze (or sky)
         kept = gain * (1 - trail_c)
@@ -112,21 +159,21 @@ def render(scene: Scene, cam: Camera, pose: Pose, rng: np.random.Generator, shad
         coef[0] = coef.get(0, 0) + gain * trail_c * F32(2.4 * TRAIL[i])
         coef_c.append(coef)
         const_c.append(kept * moss_c * MOSS_LO[i] + gain * trail_c * F32(0.7 * TRAIL[i])
-                       + np.where(hit, haze[i] * fog_c, sky) * scale)
-    inv_t = np.where(hit, 1 / ttc, 0)
+                       + np.where(hit, haze[i] * g.fog, sky) * scale)
+    return coef_c, const_c
 
-    # Full-resolution ground depth, then the primitives on top of it. Upsampled fields are [H, W] views.
-    w_up = upsample(inv_t, cam)
-    ground = w_up > F32(1 / FAR)
-    t_ground = np.where(ground, 1 / np.maximum(w_up, F32(1 / FAR)), F32(np.inf)).astype(F32).ravel()
-    t, winners = cast_camera(scene, cam, pose, t_ground)
 
-    # Ground colour everywhere (cheaper than gathering the ground pixels).
+def _ground_colour(cam: Camera, pose: Pose, ground: np.ndarray, t_ground: np.ndarray, level: np.ndarray,
+                   coef_c: list[dict], const_c: list[np.ndarray]) -> list[np.ndarray]:
+    """Ground colour planes [3 × H*W] in tone-curve units, everywhere (cheaper than gathering the ground
+    pixels): the litter texel under each pixel through the upsampled coefficients."""
+    tex = textures()
+    rot, origin = pose.rot.astype(F32), pose.centre.astype(F32)
     rays = camera_rays(cam)
     tg = np.where(ground.ravel(), t_ground, F32(FAR))
     gx = origin[0] + tg * (rot[0, 0] * rays[0] + rot[0, 1] * rays[1] + rot[0, 2])
     gy = origin[1] + tg * (rot[1, 0] * rays[0] + rot[1, 1] * rays[1] + rot[1, 2])
-    litter = tex.litter.sample(gx, gy, level=upsample(level, cam)).reshape(3, H, W)
+    litter = tex.litter.sample(gx, gy, level=upsample(level, cam)).reshape(3, cam.height, cam.width)
     planes = []
     for coef, const in zip(coef_c, const_c):
         plane = upsample(const, cam) + litter[0] * upsample(coef[0], cam)
@@ -134,8 +181,18 @@ def render(scene: Scene, cam: Camera, pose: Pose, rng: np.random.Generator, shad
             if c in coef:
                 plane += litter[c] * upsample(coef[c], cam)
         planes.append(plane.ravel())
+    return planes
 
-    kind = np.zeros(N, np.int8)
+
+def _shade_primitives(scene: Scene, cam: Camera, pose: Pose, winners: dict, smap: ShadowMap | None,
+                      planes: list[np.ndarray], exposure: list) -> np.ndarray:
+    """Shade the pixels each primitive won into ``planes`` (in place) → kind int8 [H*W]."""
+    ses, prep = scene.session, prepare(scene)
+    rot, origin = pose.rot.astype(F32), pose.centre.astype(F32)
+    haze, sun_dir = ses.haze_rgb.astype(F32), ses.sun_dir.astype(F32)
+    sun_rgb, amb_rgb = ses.sun_rgb.astype(F32), ses.ambient_rgb.astype(F32)
+    rays = camera_rays(cam)
+    kind = np.zeros(cam.height * cam.width, np.int8)
     falloff = vignette(cam)
     for k, (pix, prim, tp, cap) in winners.items():
         kind[pix] = k
@@ -157,8 +214,12 @@ def render(scene: Scene, cam: Camera, pose: Pose, rng: np.random.Generator, shad
             value += haze[i] * (1 - clear)
             value *= vig * exposure[i]
             np.put(planes[i], pix, value)
+    return kind
 
-    # Sensor grain (2×2 blocks), then the tone curve.
+
+def _develop(planes: list[np.ndarray], cam: Camera, rng: np.random.Generator, bgr: bool) -> np.ndarray:
+    """Sensor grain (2×2 blocks) on the planes (in place), then the tone curve → uint8 [H, W, 3]."""
+    H, W = cam.height, cam.width
     gy0, gx0 = (2 * int(v) for v in rng.integers(0, 1024 - max(H, W) // 2, 2))
     noise = grain()[gy0:gy0 + H, gx0:gx0 + W]
     lut = tone_lut()
@@ -167,5 +228,4 @@ def render(scene: Scene, cam: Camera, pose: Pose, rng: np.random.Generator, shad
         q = plane.reshape(H, W)
         q += noise
         channels.append(np.take(lut, q.astype(np.int32), mode="clip"))
-    colour = cv2.merge(channels[::-1] if bgr else channels)
-    return colour, t.reshape(H, W), kind.reshape(H, W)
+    return cv2.merge(channels[::-1] if bgr else channels)
