@@ -11,6 +11,7 @@ frozen evaluation of the same random ViT is recognised too.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +28,7 @@ class Backbone:
 
     name: str | None  # preset (``dinov2_vits14``, ``tiny``), None where the summary does not say
     random_init: bool | None  # None: not known
+    pretrained_by_gaft: str | None = None  # what ``gaft pretrain`` trained it on (its card), e.g. "synthetic depth"
 
     @property
     def is_dinov2(self) -> bool:
@@ -38,7 +40,34 @@ class Backbone:
         """``DINOv2``, or what it is instead: ``tiny ViT, random init``, ``dinov2_vits14 ViT, random init``."""
         if self.is_dinov2:
             return DINOV2
+        if self.pretrained_by_gaft and not self.random_init:
+            return f"{self.name} ViT pretrained by gaft on {self.pretrained_by_gaft}, a stand-in for DINOv2"
         return f"{self.name} ViT" + (", random init" if self.random_init else "")
+
+
+def pretrained_by_gaft(weights: str | None) -> str | None:
+    """What ``gaft pretrain`` trained a weights file on, from the card beside it (``backbone.card.json``):
+    "synthetic depth" for the geometry objective on a ``gaft synth`` corpus, "depth" on another corpus,
+    "a DINOv2 teacher" for distillation; None when the file has no card (not made by gaft pretrain)."""
+    if not weights:
+        return None
+    path = Path(weights)
+    card_file = path.with_name(path.name.split(".")[0] + ".card.json")
+    try:
+        card = json.loads(card_file.read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(card, Mapping) or card.get("format") != "gaft-pretrained-backbone":
+        return None
+    objective = str(card.get("objective") or "")
+    root = (card.get("corpus") or {}).get("root") if isinstance(card.get("corpus"), Mapping) else None
+    synthetic = bool(root) and any((p / "synth.json").is_file() for p in (Path(root), Path(root).parent))
+    parts = []
+    if "geometry" in objective:
+        parts.append("synthetic depth" if synthetic else "depth")
+    if "distill" in objective:
+        parts.append("a DINOv2 teacher")
+    return " and ".join(parts) or objective or None
 
 
 def adapter_record(info: RunInfo) -> dict[str, Any] | None:
@@ -81,14 +110,18 @@ def backbones(infos: Iterable[RunInfo], records: Iterable[Mapping[str, Any]] = (
     """
     infos = list(infos)
     weights: dict[str, bool] = {}  # sha256 of the values → random init
+    cards: dict[str, str] = {}  # sha256 of the values → what gaft pretrain trained them on
     for record in [*(r for r in (adapter_record(i) for i in infos) if r), *records]:
         identity = BackboneIdentity.from_record(record.get("backbone"))
         if identity.weights_sha256:
             weights[identity.weights_sha256] = identity.random_init
+            trained_on = pretrained_by_gaft(identity.weights)
+            if trained_on:
+                cards[identity.weights_sha256] = trained_on
     out: dict[str, Backbone] = {}
     for info in infos:
         if info.label in out:
             continue
         name, sha = _summary_backbone(info)
-        out[info.label] = Backbone(name, weights.get(sha) if sha else None)
+        out[info.label] = Backbone(name, weights.get(sha) if sha else None, cards.get(sha) if sha else None)
     return out

@@ -1,0 +1,37 @@
+"""A backbone made by ``gaft pretrain`` is named for what it is in reports: a stand-in for DINOv2."""
+
+from __future__ import annotations
+
+import json
+
+from gaft.evaluation.paper import display_name
+from gaft.evaluation.provenance import Backbone, pretrained_by_gaft
+
+
+def _card(folder, objective: str, synthetic: bool) -> str:
+    corpus = folder / "corpus"
+    (corpus / "traversal").mkdir(parents=True)
+    if synthetic:
+        (corpus / "synth.json").write_text("{}")  # what gaft synth leaves at a corpus's root
+    (folder / "backbone.safetensors").write_bytes(b"")
+    (folder / "backbone.card.json").write_text(json.dumps({
+        "format": "gaft-pretrained-backbone", "objective": objective,
+        "corpus": {"root": str(corpus / "traversal")}}))
+    return str(folder / "backbone.safetensors")
+
+
+def test_the_card_says_what_the_stand_in_was_trained_on(tmp_path):
+    assert pretrained_by_gaft(_card(tmp_path / "a", "geometry", synthetic=True)) == "synthetic depth"
+    assert pretrained_by_gaft(_card(tmp_path / "b", "geometry", synthetic=False)) == "depth"
+    assert pretrained_by_gaft(_card(tmp_path / "c", "geometry+distill", synthetic=True)) == (
+        "synthetic depth and a DINOv2 teacher")
+    assert pretrained_by_gaft(str(tmp_path / "no_card.pth")) is None
+    assert pretrained_by_gaft(None) is None
+
+
+def test_reports_name_the_stand_in_plainly():
+    stand_in = Backbone("compact_xs14", random_init=False, pretrained_by_gaft="synthetic depth")
+    assert display_name("frozen_rollout", stand_in.text) == (
+        "Frozen compact_xs14 ViT pretrained by gaft on synthetic depth, a stand-in for DINOv2")
+    assert Backbone("tiny", random_init=True).text == "tiny ViT, random init"  # unchanged for the others
+    assert Backbone("dinov2_vits14", random_init=False).text == "DINOv2"
