@@ -84,6 +84,23 @@ def adapter_record(info: RunInfo) -> dict[str, Any] | None:
         return None
 
 
+def _stage1_weights_path(info: RunInfo) -> str | None:
+    """The weights path the Stage 1 fit of an evaluation's adapter was given (its run's ``config.yaml``; a
+    record keeps only the file name), or None."""
+    file = info.summary.get("adapter_file")
+    if not file:
+        return None
+    config = Path(file).parent.parent / "config.yaml"
+    try:
+        import yaml
+
+        backbone = yaml.safe_load(config.read_text())["model"]["init_args"]["backbone"]
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return None
+    weights = backbone.get("weights") if isinstance(backbone, Mapping) else None
+    return weights if isinstance(weights, str) else None
+
+
 def lora_scale(record: Mapping[str, Any] | None) -> float | None:
     """The factor in front of B A of a LoRA adapter record (α, or α / r under ``alpha_mode: ratio``), else None."""
     adapter = (record or {}).get("adapter") or {}
@@ -111,11 +128,12 @@ def backbones(infos: Iterable[RunInfo], records: Iterable[Mapping[str, Any]] = (
     infos = list(infos)
     weights: dict[str, bool] = {}  # sha256 of the values → random init
     cards: dict[str, str] = {}  # sha256 of the values → what gaft pretrain trained them on
-    for record in [*(r for r in (adapter_record(i) for i in infos) if r), *records]:
+    paths = [(adapter_record(i), _stage1_weights_path(i)) for i in infos]
+    for record, path in [*((r, p) for r, p in paths if r), *((r, None) for r in records)]:
         identity = BackboneIdentity.from_record(record.get("backbone"))
         if identity.weights_sha256:
             weights[identity.weights_sha256] = identity.random_init
-            trained_on = pretrained_by_gaft(identity.weights)
+            trained_on = pretrained_by_gaft(path) or pretrained_by_gaft(identity.weights)
             if trained_on:
                 cards[identity.weights_sha256] = trained_on
     out: dict[str, Backbone] = {}
