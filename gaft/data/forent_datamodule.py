@@ -183,7 +183,42 @@ def _worker_init(_: int) -> None:
     torch.set_num_threads(1)
 
 
-class ForEntDataModule(pl.LightningDataModule):
+class ResumableSampling:
+    """The DataModule half of an exact mid-epoch resume over a :class:`GlobalBatchSampler`.
+
+    ``state_dict`` saves the sampler's epoch and the batches consumed in it; ``load_state_dict`` keeps them
+    until :meth:`_sampled` hands them to the next training sampler. Used by the Stage 1 and the pretraining
+    DataModules.
+    """
+
+    trainer: Any
+    _resume: dict[str, int] | None = None
+    _sampler: GlobalBatchSampler | None = None
+
+    def _sampled(self, sampler: GlobalBatchSampler) -> GlobalBatchSampler:
+        """``sampler``, moved to a restored position if there is one; remembered for :meth:`state_dict`."""
+        if self._resume is not None:
+            sampler.resume(self._resume["epoch"], self._resume["batches_done"])
+            self._resume = None
+        self._sampler = sampler
+        return sampler
+
+    def state_dict(self) -> dict[str, Any]:
+        trainer = self.trainer
+        if trainer is None or self._sampler is None:
+            return {}
+        # The epoch the consumed batches belong to is the sampler's (Lightning set it when that epoch began):
+        # at an epoch's end ``trainer.current_epoch`` already names the next one, whose batches are not
+        # consumed, and a resume must not skip them.
+        return {"epoch": int(self._sampler.epoch),
+                "batches_done": int(trainer.fit_loop.epoch_loop.batch_progress.current.processed)}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        if state_dict:
+            self._resume = {"epoch": int(state_dict["epoch"]), "batches_done": int(state_dict["batches_done"])}
+
+
+class ForEntDataModule(ResumableSampling, pl.LightningDataModule):
     """RGB-D traversal set → Stage 1 batches (see the module docstring for splits, order and failures).
 
     Args:
@@ -341,11 +376,7 @@ class ForEntDataModule(pl.LightningDataModule):
         if sampler.num_batches == 0:
             raise DatasetError(f"the training split of {self.root} has {len(self.train_set)} frames, fewer than one "
                                f"global batch ({self.batch_size} × {world} processes)")
-        if self._resume is not None:
-            sampler.resume(self._resume["epoch"], self._resume["batches_done"])
-            self._resume = None
-        self._sampler = sampler
-        return self._loader(self.train_set, sampler=sampler)
+        return self._loader(self.train_set, sampler=self._sampled(sampler))
 
     def val_dataloader(self) -> DataLoader | list:
         self.setup("validate")
@@ -359,20 +390,6 @@ class ForEntDataModule(pl.LightningDataModule):
             return None
         return default_collate([dataset[i] for i in range(min(count, len(dataset)))])
 
-    # resumable position in the epoch ----------------------------------------------------------
-    def state_dict(self) -> dict[str, Any]:
-        trainer = self.trainer
-        if trainer is None or self._sampler is None:
-            return {}
-        # The epoch the consumed batches belong to is the sampler's (Lightning set it when that epoch began):
-        # at an epoch's end ``trainer.current_epoch`` already names the next one, whose batches are not
-        # consumed, and a resume must not skip them.
-        return {"epoch": int(self._sampler.epoch),
-                "batches_done": int(trainer.fit_loop.epoch_loop.batch_progress.current.processed)}
-
-    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        if state_dict:
-            self._resume = {"epoch": int(state_dict["epoch"]), "batches_done": int(state_dict["batches_done"])}
 
 
 __all__ = ["ForEntDataModule", "GlobalBatchSampler", "TraversalDataset", "split_by_sequence"]

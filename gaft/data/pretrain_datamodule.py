@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from gaft.data.forent_datamodule import GlobalBatchSampler, split_by_sequence
+from gaft.data.forent_datamodule import GlobalBatchSampler, ResumableSampling, split_by_sequence
 from gaft.data.preprocess import preprocess
 from gaft.data.rgbd import MANIFEST, DatasetError, FrameError, TraversalSet
 from gaft.priors.targets import geometry_targets
@@ -78,7 +78,7 @@ class _Memory(Dataset):
         return {"image": self.images[i], "targets": self.targets[i], "masks": self.masks[i], "index": i}
 
 
-class PretrainDataModule(pl.LightningDataModule):
+class PretrainDataModule(ResumableSampling, pl.LightningDataModule):
     """RGB-D traversal set → pretraining batches (see the module docstring).
 
     Args:
@@ -161,11 +161,7 @@ class PretrainDataModule(pl.LightningDataModule):
         if sampler.num_batches == 0:
             raise DatasetError(f"the training split of {self.root} has {len(self.train_set)} frames, fewer than one "
                                f"batch of {self.batch_size} × {world} processes")
-        if self._resume is not None:
-            sampler.resume(self._resume["epoch"], self._resume["batches_done"])
-            self._resume = None
-        self._sampler = sampler
-        return DataLoader(self.train_set, batch_size=self.batch_size, sampler=sampler)
+        return DataLoader(self.train_set, batch_size=self.batch_size, sampler=self._sampled(sampler))
 
     def val_dataloader(self) -> DataLoader | list:
         self.setup("validate")
@@ -179,17 +175,6 @@ class PretrainDataModule(pl.LightningDataModule):
         if n < 1:
             return None
         return {"image": dataset.images[:n], "targets": dataset.targets[:n], "masks": dataset.masks[:n]}
-
-    def state_dict(self) -> dict[str, Any]:
-        trainer = self.trainer
-        if trainer is None or self._sampler is None:
-            return {}
-        return {"epoch": int(self._sampler.epoch),
-                "batches_done": int(trainer.fit_loop.epoch_loop.batch_progress.current.processed)}
-
-    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        if state_dict:
-            self._resume = {"epoch": int(state_dict["epoch"]), "batches_done": int(state_dict["batches_done"])}
 
 
 __all__ = ["PretrainDataModule"]

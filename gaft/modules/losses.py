@@ -133,3 +133,21 @@ def warmup_cosine(step: int, total_steps: int, warmup_steps: int, min_factor: fl
         return 1.0
     progress = min(1.0, (step - warmup_steps) / decay_steps)
     return min_factor + (1.0 - min_factor) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def adamw_warmup_cosine(params, total_steps: int, *, lr: float, weight_decay: float, betas: tuple[float, float],
+                        warmup_frac: float, min_lr_frac: float) -> dict:
+    """``configure_optimizers``' answer for Stage 1 and pretraining: AdamW with :func:`warmup_cosine` per step.
+
+    ``total_steps`` is the trainer's estimate of optimiser steps (at least 1); the warm-up is ``warmup_frac`` of it.
+    """
+    from functools import partial
+
+    from torch.optim.lr_scheduler import LambdaLR
+
+    optimizer = torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, betas=betas)
+    total = max(1, int(total_steps))
+    schedule = partial(warmup_cosine, total_steps=total, warmup_steps=min(total, round(warmup_frac * total)),
+                       min_factor=min_lr_frac)
+    return {"optimizer": optimizer,
+            "lr_scheduler": {"scheduler": LambdaLR(optimizer, schedule), "interval": "step", "frequency": 1}}

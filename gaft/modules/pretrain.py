@@ -19,21 +19,19 @@ submodule: checkpoints hold the student, the heads and the optimiser only.
 from __future__ import annotations
 
 import warnings
-from functools import partial
 from typing import Any, Literal
 
 import lightning.pytorch as pl
 import torch
 from lightning.pytorch.callbacks import Callback
 from torch import Tensor
-from torch.optim.lr_scheduler import LambdaLR
 
 from gaft.backbone import BackboneConfig, RandomInitWarning, build_backbone
 from gaft.data.preprocess import IMAGENET_MEAN, IMAGENET_STD
 from gaft.errors import UserError
 from gaft.heads.pretrain import DistillHead, GeometryHead, distill_loss, geometry_loss, prediction_grid
 from gaft.io import file_sha256
-from gaft.modules.losses import warmup_cosine
+from gaft.modules.losses import adamw_warmup_cosine
 
 OBJECTIVES = ("geometry", "distill", "geometry+distill")
 
@@ -170,12 +168,9 @@ class BackbonePretraining(pl.LightningModule):
             self.log(f"val/{key}", value, prog_bar=key == "loss", batch_size=len(x))
 
     def configure_optimizers(self) -> dict[str, Any]:
-        optimizer = torch.optim.AdamW(self.parameters(), lr=self.lr, weight_decay=self.weight_decay, betas=self.betas)
-        total = max(1, int(self.trainer.estimated_stepping_batches))
-        warmup = min(total, round(self.warmup_frac * total))
-        schedule = partial(warmup_cosine, total_steps=total, warmup_steps=warmup, min_factor=self.min_lr_frac)
-        return {"optimizer": optimizer,
-                "lr_scheduler": {"scheduler": LambdaLR(optimizer, schedule), "interval": "step", "frequency": 1}}
+        return adamw_warmup_cosine(self.parameters(), self.trainer.estimated_stepping_batches, lr=self.lr,
+                                   weight_decay=self.weight_decay, betas=self.betas, warmup_frac=self.warmup_frac,
+                                   min_lr_frac=self.min_lr_frac)
 
     def on_fit_start(self) -> None:
         datamodule = getattr(self.trainer, "datamodule", None)

@@ -18,7 +18,6 @@ import math
 from collections import Counter
 from collections.abc import Mapping
 from dataclasses import asdict
-from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -26,13 +25,12 @@ import lightning.pytorch as pl
 import torch
 from lightning.pytorch.utilities import rank_zero_info
 from torch import Tensor
-from torch.optim.lr_scheduler import LambdaLR
 
 from gaft.adapters.base import Adapter, AdapterByName
 from gaft.adapters.io import backbone_record, save_adapter
 from gaft.backbone import BackboneConfig, attention_rollout
 from gaft.errors import UserError
-from gaft.modules.losses import geo_loss, kl_loss, stage1_loss, warmup_cosine
+from gaft.modules.losses import adamw_warmup_cosine, geo_loss, kl_loss, stage1_loss
 
 log = logging.getLogger(__name__)
 
@@ -213,13 +211,9 @@ class GeoAnchoredAdaptation(pl.LightningModule):
 
     # optimisation -----------------------------------------------------------------------------
     def configure_optimizers(self) -> dict[str, Any]:
-        params = list(self.adapter.parameters())
-        optimizer = torch.optim.AdamW(params, lr=self.lr, weight_decay=self.weight_decay, betas=self.betas)
-        total = max(1, int(self.trainer.estimated_stepping_batches))
-        warmup = min(total, round(self.warmup_frac * total))
-        schedule = partial(warmup_cosine, total_steps=total, warmup_steps=warmup, min_factor=self.min_lr_frac)
-        return {"optimizer": optimizer,
-                "lr_scheduler": {"scheduler": LambdaLR(optimizer, schedule), "interval": "step", "frequency": 1}}
+        return adamw_warmup_cosine(list(self.adapter.parameters()), self.trainer.estimated_stepping_batches,
+                                   lr=self.lr, weight_decay=self.weight_decay, betas=self.betas,
+                                   warmup_frac=self.warmup_frac, min_lr_frac=self.min_lr_frac)
 
     def on_fit_start(self) -> None:
         datamodule = getattr(self.trainer, "datamodule", None)
