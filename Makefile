@@ -3,6 +3,10 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+# Test workers (pytest-xdist): one per core, at most 4; none on a single core. Each worker takes its share of the
+# cores for its OpenMP threads (tests/conftest.py). `make test TEST_WORKERS=0` runs the suite in one process.
+TEST_WORKERS ?= $(shell n=$$(nproc 2>/dev/null || echo 1); if [ $$n -gt 4 ]; then n=4; elif [ $$n -lt 2 ]; then n=0; fi; echo $$n)
+PYTEST_PARALLEL := -n $(TEST_WORKERS) --dist loadgroup
 
 .PHONY: venv install test test-fast lint demo bench clean
 
@@ -26,12 +30,12 @@ lint: install
 # The whole suite, then the reproducibility tests (marker "numerics") once more in another numeric environment:
 # one thread and PyTorch's non-vectorised kernels, so that a promise which holds on one CPU only fails here.
 test: install lint
-	$(VENV)/bin/pytest -q --durations=15
-	OMP_NUM_THREADS=1 ATEN_CPU_CAPABILITY=default $(VENV)/bin/pytest -q -m numerics -p no:cacheprovider
+	$(VENV)/bin/pytest -q $(PYTEST_PARALLEL) --durations=15
+	OMP_NUM_THREADS=1 ATEN_CPU_CAPABILITY=default $(VENV)/bin/pytest -q $(PYTEST_PARALLEL) -m numerics -p no:cacheprovider
 
 # Everything except the end-to-end runs of whole commands and studies (marker "e2e").
 test-fast: install
-	$(VENV)/bin/pytest -q -m "not e2e"
+	$(VENV)/bin/pytest -q $(PYTEST_PARALLEL) -m "not e2e"
 
 demo: install
 	$(PY) -m gaft.demo

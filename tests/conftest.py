@@ -11,6 +11,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 # Tests run on the CPU.
 os.environ.setdefault("CUDA_VISIBLE_DEVICES", "")
 
+# Under pytest-xdist (`make test` runs two workers) each worker takes its share of the cores, it and the
+# processes it starts: more OpenMP threads than cores only wait for each other. Set before torch is imported.
+if "PYTEST_XDIST_WORKER_COUNT" in os.environ:
+    _cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    os.environ.setdefault("OMP_NUM_THREADS", str(max(1, _cpus // int(os.environ["PYTEST_XDIST_WORKER_COUNT"]))))
+
 
 @pytest.fixture(scope="module")
 def one_thread():
@@ -58,8 +64,22 @@ E2E_TESTS = (
 
 def pytest_collection_modifyitems(config, items):
     tests = Path(__file__).resolve().parent
+    modules = {item: Path(str(item.fspath)).resolve().relative_to(tests).as_posix() for item in items}
     for item in items:
         node = item.nodeid.split("tests/", 1)[-1]
-        module = Path(str(item.fspath)).resolve().relative_to(tests).as_posix()
-        if module in E2E_MODULES or any(node.startswith(prefix) for prefix in E2E_TESTS):
+        if modules[item] in E2E_MODULES or any(node.startswith(prefix) for prefix in E2E_TESTS):
             item.add_marker(pytest.mark.e2e)
+    # Under pytest-xdist (`make test`: --dist loadgroup) a module runs on one worker, so that its module-scoped
+    # fixtures are built once; the modules that use the golden study (one session-scoped run) share a worker.
+    golden = {modules[item] for item in items if "golden_run" in getattr(item, "fixturenames", ())}
+    group = {item: "golden" if modules[item] in golden else modules[item] for item in items}
+    for item in items:
+        item.add_marker(pytest.mark.xdist_group(group[item]))
+    # Longest first, so that no worker is left with a long group at the end: the golden group, then the groups
+    # with end-to-end tests, then the rest, each in collection order.
+    heavy = {group[item] for item in items if item.get_closest_marker("e2e")}
+    rank = {name: 0 if name == "golden" else 1 if name in heavy else 2 for name in group.values()}
+    first = {}
+    for index, item in enumerate(items):
+        first.setdefault(group[item], index)
+    items.sort(key=lambda item: (rank[group[item]], first[group[item]]))

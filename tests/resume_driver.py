@@ -1,4 +1,7 @@
-"""A Stage 1 fit in its own process, for the resume tests: ``python resume_driver.py ROOT OUT EPOCHS [KILL] [CKPT]``.
+"""A Stage 1 fit in its own process, for the resume tests: ``python resume_driver.py ROOT OUT EPOCHS [KILL] [CKPT]``,
+or ``python resume_driver.py --serve``: a fork server that pays the imports once and runs each fit read from
+stdin (a JSON list ``[ROOT, OUT, EPOCHS, KILL, CKPT]`` per line) in a child forked for it, answering each line
+with the child's exit status (``-9`` for SIGKILL) on stdout.
 
 ``KILL`` is ``step:N`` (SIGKILL at the start of the Nth training batch, after the checkpoint of step N-1),
 ``epoch:N`` (SIGKILL at the start of epoch N) or ``saved:N`` (SIGKILL just after ``last.ckpt`` of step N is
@@ -9,6 +12,7 @@ written after every step, and ``last.ckpt`` is what a resume reads. At the end t
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import sys
@@ -70,6 +74,32 @@ def main(root: str, out: str, epochs: int, kill: str | None, ckpt: str | None) -
     torch.save({"global_step": trainer.global_step, "adapter": module.adapter.state_dict()}, f"{out}/result.pt")
 
 
+def serve() -> None:
+    """One forked child per line of stdin; nothing has run in this process that a child could inherit (no
+    OpenMP pool, no seeded generator), so each fit starts as a fresh interpreter's would."""
+    for line in sys.stdin:
+        root, out, epochs, kill, ckpt = json.loads(line)
+        pid = os.fork()
+        if pid == 0:  # the child: its stdout is the protocol's, so it writes to stderr
+            os.dup2(2, 1)
+            code = 0
+            try:
+                main(root, out, int(epochs), kill or None, ckpt or None)
+            except BaseException:  # noqa: BLE001 - reported, and the exit status says so
+                import traceback
+
+                traceback.print_exc()
+                code = 1
+            finally:
+                sys.stderr.flush()
+                os._exit(code)
+        _, status = os.waitpid(pid, 0)
+        print(os.waitstatus_to_exitcode(status), flush=True)
+
+
 if __name__ == "__main__":
-    args = sys.argv[1:] + [None] * (5 - len(sys.argv[1:]))
-    main(args[0], args[1], int(args[2]), args[3] or None, args[4] or None)
+    if sys.argv[1:] == ["--serve"]:
+        serve()
+    else:
+        args = sys.argv[1:] + [None] * (5 - len(sys.argv[1:]))
+        main(args[0], args[1], int(args[2]), args[3] or None, args[4] or None)

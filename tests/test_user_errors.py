@@ -1,7 +1,9 @@
 """User errors are messages, not tracebacks: every command given a broken input ends with one located line.
 
-Each case runs ``python -m gaft ...`` in its own process, as a user would, and checks the exit status, that
-stderr names the file or key on one ``gaft COMMAND:`` line, and that no traceback was printed.
+Each case runs ``gaft.cli.main(ARGV)``, as ``python -m gaft ARGV`` does, and checks the exit status, that stderr
+names the file or key on one ``gaft COMMAND:`` line, and that no traceback was printed. The cases share one
+interpreter (importing Lightning costs seconds per process); one case also runs as ``python -m gaft`` in a
+process of its own, the entry point a user types.
 """
 
 from __future__ import annotations
@@ -26,16 +28,22 @@ def tiny(tmp_path_factory):
     return tiny_dataset(tmp_path_factory)
 
 
+def _write_files(where: Path) -> Path:
+    """The broken inputs of the command cases: a plain file, empty and cut-short checkpoints, a junk adapter
+    and a ``.npy`` renamed ``.npz``."""
+    (where / "a_file").write_text("x")
+    (where / "empty.ckpt").write_bytes(b"")
+    (where / "cut_short.ckpt").write_bytes(b"PK\x03\x04\x14\x00 cut short")
+    (where / "junk.safetensors").write_bytes(b"junk")
+    np.save(where / "features.npy", np.zeros((3, 4)))
+    (where / "features.npy").rename(where / "renamed.npz")
+    return where
+
+
 @pytest.fixture()
 def files(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    (tmp_path / "a_file").write_text("x")
-    (tmp_path / "empty.ckpt").write_bytes(b"")
-    (tmp_path / "truncated.ckpt").write_bytes(b"PK\x03\x04\x14\x00 cut short")
-    (tmp_path / "junk.safetensors").write_bytes(b"junk")
-    np.save(tmp_path / "features.npy", np.zeros((3, 4)))
-    (tmp_path / "features.npy").rename(tmp_path / "renamed.npz")
-    return tmp_path
+    return _write_files(tmp_path)
 
 
 def gaft(*argv: str, cwd: Path) -> subprocess.CompletedProcess:
@@ -52,7 +60,7 @@ def _cases(tiny):
     return {
         "fit: missing data root": ([*fit, "--data.root", "/nonexistent"], "/nonexistent/manifest.csv"),
         "fit: 0-byte checkpoint": ([*fit, "--data.root", tr, "--ckpt_path", "empty.ckpt"], "empty.ckpt"),
-        "fit: truncated checkpoint": ([*fit, "--data.root", tr, "--ckpt_path", "truncated.ckpt"], "truncated.ckpt"),
+        "fit: cut-short checkpoint": ([*fit, "--data.root", tr, "--ckpt_path", "cut_short.ckpt"], "cut_short.ckpt"),
         "test: missing hazard set": ([*frozen, "--data.root", "/nonexistent"], "/nonexistent/manifest.csv"),
         "test: garbage adapter file": (["test", "--config", str(c / "probe/gaft.yaml"), *TINY, "--data.root", hz,
                                         "--model.backbone.name", "tiny", "--model.adapter", "junk.safetensors",
@@ -71,7 +79,7 @@ def _cases(tiny):
     }
 
 
-CASES = ["fit: missing data root", "fit: 0-byte checkpoint", "fit: truncated checkpoint", "test: missing hazard set",
+CASES = ["fit: missing data root", "fit: 0-byte checkpoint", "fit: cut-short checkpoint", "test: missing hazard set",
          "test: garbage adapter file", "test: out_dir is a file", "predict: out_dir is a file",
          "supervised: missing hazard set", "loso: .npy renamed .npz", "prior: out is a file",
          "synth: out below a file", "report: no run directory", "study: missing study file",
@@ -79,38 +87,42 @@ CASES = ["fit: missing data root", "fit: 0-byte checkpoint", "fit: truncated che
 
 
 @pytest.mark.parametrize("case", CASES)
-def test_a_broken_input_is_one_located_message(case, tiny, files):
+def test_a_broken_input_is_one_located_message(case, tiny, batch):
+    """Each case through ``gaft.cli.main`` in the batch interpreter; ``python -m gaft`` itself is the next test."""
     argv, where = _cases(tiny)[case]
-    done = gaft(*argv, cwd=files)
-    err = done.stderr
-    assert done.returncode != 0, err
+    err = batch[case]["stderr"]
+    assert batch[case]["rc"] not in (0, 99), err
     assert "Traceback" not in err and 'File "' not in err and where in err, err
-    command = argv[0] if argv[0] != "data" else "data"
-    assert len([line for line in err.splitlines() if line.startswith(f"gaft {command}")]) == 1, err
+    assert len([line for line in err.splitlines() if line.startswith(f"gaft {argv[0]}")]) == 1, err
 
 
-def test_debug_shows_the_traceback(tiny, files):
-    argv, _ = _cases(tiny)["fit: missing data root"]
-    done = gaft(*argv, "--debug", cwd=files)
-    assert done.returncode != 0 and "Traceback" in done.stderr and "DatasetError" in done.stderr
+def test_python_dash_m_gaft_gives_the_one_line(tiny, files):
+    """The entry point a user runs, in a process of its own: one located line, and nothing that a logging handler
+    or a warning wrote beside it is a traceback."""
+    argv, where = _cases(tiny)["fit: missing data root"]
+    done = gaft(*argv, cwd=files)
+    assert done.returncode == 2 and "Traceback" not in done.stderr and where in done.stderr, done.stderr
+    assert len([line for line in done.stderr.splitlines() if line.startswith("gaft fit")]) == 1, done.stderr
 
 
-def test_a_feature_file_that_is_fine_still_runs(files):
-    table = synthetic_feature_table({"log": 5, "protrusion": 5}, normals=30, variants=1, dim=4, seed=0)
-    save_features(files / "ok.npz", table)
-    done = gaft("loso", "--features", "ok.npz", "--out", "fine", "--protocol.repetitions", "1", "--protocol.folds",
-                "3", "--protocol.progress", "false", "--protocol.tensorboard", "false", cwd=files)
-    assert done.returncode == 0, done.stderr
+def test_debug_lets_the_error_through(batch):
+    """With ``--debug`` main() raises the error itself, which Python prints as a traceback."""
+    result = batch["fit: missing data root, --debug"]
+    assert result["rc"] == 99 and "DatasetError" in result["stderr"], result
+
+
+def test_a_feature_file_that_is_fine_still_runs(batch):
+    assert batch["loso: a fine feature file"]["rc"] == 0, batch["loso: a fine feature file"]["stderr"]
 
 
 # --- one interpreter, many cases: `gaft.cli.main` per case in a single subprocess --------------------------
 # Starting Python and importing Lightning costs seconds; the point of each case (its exit status and its one
 # located line) is asserted per case all the same.
 BATCH = """
-import contextlib, io, json, sys
+import contextlib, io, json, sys, time
 from gaft.cli import main
 for argv in json.loads(sys.argv[1]):
-    err, out = io.StringIO(), io.StringIO()
+    err, out, start = io.StringIO(), io.StringIO(), time.perf_counter()
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):
         try:
             rc = main(argv)
@@ -119,7 +131,8 @@ for argv in json.loads(sys.argv[1]):
         except BaseException as exc:  # noqa: BLE001 - reported as a traceback
             rc = 99
             print(f"Traceback (uncaught): {type(exc).__name__}: {exc}", file=err)
-    print(json.dumps({"rc": rc, "stderr": err.getvalue(), "stdout": out.getvalue()}))
+    print(json.dumps({"rc": rc, "stderr": err.getvalue(), "stdout": out.getvalue(),
+                      "seconds": round(time.perf_counter() - start, 2)}))
 """
 
 MINI_FIT = """
@@ -239,9 +252,9 @@ def _adapter_without_json(path: Path) -> None:
 
 
 @pytest.fixture(scope="module")
-def batch(tmp_path_factory):
-    """Every batched case of this file, run once."""
-    where = tmp_path_factory.mktemp("batch")
+def batch(tmp_path_factory, tiny):
+    """Every case of this file but the entry point's own, run once in one interpreter."""
+    where = _write_files(tmp_path_factory.mktemp("batch"))
     (where / "fit.yaml").write_text(MINI_FIT)
     (where / "list.yaml").write_text("- just\n- a list\n")
     (where / "x.adapter.safetensors").write_bytes(b"\x50" + bytes(7) + b'{"__metadata__": {}}' + bytes(60))
@@ -275,6 +288,11 @@ def batch(tmp_path_factory):
     cases["loso: int64 features"] = ["loso", "--features", "int.npz", "--out", "lo"]
     cases["study: a list"] = ["study", "--config", "list.yaml"]
     cases["loso: a list"] = ["loso", "--config", "list.yaml"]
+    cases.update({name: argv for name, (argv, _) in _cases(tiny).items()})
+    cases["fit: missing data root, --debug"] = [*cases["fit: missing data root"], "--debug"]
+    cases["loso: a fine feature file"] = ["loso", "--features", "float.npz", "--out", "fine", "--protocol.repetitions",
+                                          "1", "--protocol.folds", "3", "--protocol.progress", "false",
+                                          "--protocol.tensorboard", "false"]
     return run_batch(cases, where)
 
 

@@ -6,6 +6,7 @@ weights (bit for bit: the data order, the optimiser and the schedule all resume 
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -26,24 +27,42 @@ def traversal(tmp_path_factory):
     return make_traversal(tmp_path_factory.mktemp("trav"), frames=10, sequences=5)
 
 
-def _fit(root: Path, out: Path, kill: str | None = None, ckpt: Path | None = None) -> int:
+@pytest.fixture(scope="module")
+def driver(tmp_path_factory):
+    """The driver as a fork server: Lightning is imported once, and every fit is a process of its own (forked),
+    so that SIGKILL ends it as it would end a user's run."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(HERE.parent), str(HERE)]), "OMP_NUM_THREADS": "1"}
-    args = [sys.executable, str(DRIVER), str(root), str(out), str(EPOCHS), kill or "", str(ckpt or "")]
-    return subprocess.run(args, env=env, capture_output=True, text=True, timeout=300).returncode
+    log = tmp_path_factory.mktemp("driver") / "stderr.txt"
+    with log.open("w") as stderr:
+        server = subprocess.Popen([sys.executable, str(DRIVER), "--serve"], env=env, stdin=subprocess.PIPE,
+                                  stdout=subprocess.PIPE, stderr=stderr, text=True)
+        yield server, log
+        server.stdin.close()
+        server.wait(timeout=60)
+
+
+def _fit(driver, root: Path, out: Path, kill: str | None = None, ckpt: Path | None = None) -> int:
+    """The exit status of one fit run by the driver (-9: killed)."""
+    server, log = driver
+    server.stdin.write(json.dumps([str(root), str(out), EPOCHS, kill or "", str(ckpt or "")]) + "\n")
+    server.stdin.flush()
+    answer = server.stdout.readline()
+    assert answer, f"the resume driver ended: {log.read_text()[-3000:]}"
+    return int(answer)
 
 
 @pytest.fixture(scope="module")
-def uninterrupted(traversal, tmp_path_factory):
+def uninterrupted(driver, traversal, tmp_path_factory):
     out = tmp_path_factory.mktemp("full")
-    assert _fit(traversal, out) == 0
+    assert _fit(driver, traversal, out) == 0
     return torch.load(out / "result.pt")
 
 
 @pytest.mark.parametrize("kill", ["epoch:1", "step:6"], ids=["end_of_epoch", "mid_epoch"])
-def test_a_killed_fit_resumes_exactly(traversal, uninterrupted, tmp_path, kill):
-    assert _fit(traversal, tmp_path, kill=kill) == -9  # SIGKILL: nothing after the last checkpoint survives
+def test_a_killed_fit_resumes_exactly(driver, traversal, uninterrupted, tmp_path, kill):
+    assert _fit(driver, traversal, tmp_path, kill=kill) == -9  # SIGKILL: nothing after the last checkpoint survives
     assert not (tmp_path / "result.pt").exists()
-    assert _fit(traversal, tmp_path, ckpt=tmp_path / "last.ckpt") == 0
+    assert _fit(driver, traversal, tmp_path, ckpt=tmp_path / "last.ckpt") == 0
     resumed = torch.load(tmp_path / "result.pt")
     assert uninterrupted["global_step"] == 2 * 4 and resumed["global_step"] == uninterrupted["global_step"]
     for key, value in uninterrupted["adapter"].items():
@@ -88,10 +107,11 @@ def _adapter(path: Path) -> tuple[int, dict]:
     return record["training"]["global_step"], load_file(str(path))
 
 
-def test_no_adapter_is_older_than_its_checkpoint_after_a_kill_or_a_resume(traversal, uninterrupted, tmp_path):
+def test_no_adapter_is_older_than_its_checkpoint_after_a_kill_or_a_resume(driver, traversal, uninterrupted,
+                                                                         tmp_path):
     final = 2 * 4
     # killed just after the final last.ckpt: its adapter was written before it, in the same save
-    assert _fit(traversal, tmp_path, kill=f"saved:{final}") == -9
+    assert _fit(driver, traversal, tmp_path, kill=f"saved:{final}") == -9
     step, tensors = _adapter(tmp_path / "last.adapter.safetensors")
     assert step == final
     for key, value in uninterrupted["adapter"].items():
@@ -101,7 +121,7 @@ def test_no_adapter_is_older_than_its_checkpoint_after_a_kill_or_a_resume(traver
     for suffix in (".safetensors", ".json"):
         (tmp_path / f"stepstep=2.adapter{suffix}").replace(tmp_path / f"last.adapter{suffix}")
     assert _adapter(tmp_path / "last.adapter.safetensors")[0] == 2
-    assert _fit(traversal, tmp_path, ckpt=tmp_path / "last.ckpt") == 0
+    assert _fit(driver, traversal, tmp_path, ckpt=tmp_path / "last.ckpt") == 0
     step, tensors = _adapter(tmp_path / "last.adapter.safetensors")
     assert step == final
     for key, value in uninterrupted["adapter"].items():

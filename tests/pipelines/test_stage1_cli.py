@@ -226,12 +226,24 @@ def test_two_nodes_through_slurm_ranks_write_the_adapter_once_and_match_one_proc
                               env={**env, **_slurm_env(2, 1, rank, MASTER_ADDR="127.0.0.1", MASTER_PORT=port),
                                    "EXPORT_LOG": str(tmp_path / "nodes.jsonl")})
              for rank in (0, 1)]
+    # the reference, one process of batch 4, runs in this process while the ranks run
+    from gaft.cli import main
+    from gaft.modules.stage1 import GeoAnchoredAdaptation
+
+    export, written = GeoAnchoredAdaptation.export_adapter, []
+
+    def counted(self, path, **facts):
+        written.append({"rank": self.global_rank, "file": os.path.basename(path)})
+        return export(self, path, **facts)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.chdir(tmp_path)
+        mp.setattr(sys, "argv", ["gaft"])
+        mp.setattr(GeoAnchoredAdaptation, "export_adapter", counted)
+        assert main([*base[2:], "--data.batch_size", "4", "--trainer.logger.init_args.name", "one"]) == 0
     outputs = [node.communicate(timeout=300)[0] for node in nodes]
     assert [node.returncode for node in nodes] == [0, 0], outputs[0][-3000:] + outputs[1][-3000:]
-    one = subprocess.run([*base, "--data.batch_size", "4", "--trainer.logger.init_args.name", "one"], cwd=tmp_path,
-                         env={**env, "EXPORT_LOG": str(tmp_path / "one.jsonl")}, capture_output=True, text=True,
-                         timeout=300)
-    assert one.returncode == 0, one.stdout[-3000:] + one.stderr[-3000:]
+    (tmp_path / "one.jsonl").write_text("".join(json.dumps(line) + "\n" for line in written))
 
     exports = {name: [json.loads(line) for line in (tmp_path / f"{name}.jsonl").read_text().splitlines()]
                for name in ("nodes", "one")}
