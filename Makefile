@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 # Test workers (pytest-xdist): one per core, at most 4; none on a single core. Each worker takes its share of the
 # cores for its OpenMP threads (tests/conftest.py). `make test TEST_WORKERS=0` runs the suite in one process.
 TEST_WORKERS ?= $(shell n=$$(nproc 2>/dev/null || echo 1); if [ $$n -gt 4 ]; then n=4; elif [ $$n -lt 2 ]; then n=0; fi; echo $$n)
-PYTEST_PARALLEL := -n $(TEST_WORKERS) --dist loadgroup
+PYTEST_PARALLEL := -n $(TEST_WORKERS) --dist loadgroup --no-loadscope-reorder
 
 .PHONY: venv install test test-fast lint demo bench clean
 
