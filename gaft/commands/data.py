@@ -129,7 +129,8 @@ def _bag_line(bag) -> str:
 
 def import_run(cfg) -> int:
     from gaft.data.bags import BagError
-    from gaft.data.bags.import_bag import MANIFEST, BagImportConfig, import_bags
+    from gaft.data.bags.import_bag import BagImportConfig, import_bags
+    from gaft.data.bags.layout import MANIFEST
 
     try:
         config = _build(BagImportConfig, cfg)

@@ -22,9 +22,6 @@ can be added one run at a time). A bag imported before with other settings is re
 
 from __future__ import annotations
 
-import csv
-import io
-import json
 import shutil
 import time
 from collections.abc import Iterator, Sequence
@@ -35,20 +32,15 @@ from typing import Literal
 import numpy as np
 
 from gaft.data.bags.errors import BagError, where
+from gaft.data.bags.layout import DONE, RECORD_FORMAT, RUNNING, read_record, record_path, write_layout
 from gaft.data.bags.reader import BagSource, open_bag, resolve_bag, unique_names
 from gaft.data.bags.scan import COLOUR, DEPTH, BagScan, TopicRequest, output_camera, scan_bag, selected_images
-from gaft.data.bags.sync import NS, first_of_each_stamp, pair_nearest, stamp_text, subsample
+from gaft.data.bags.sync import NS, first_of_each_stamp, pair_nearest, subsample
 from gaft.data.bags.writer import FrameJob, FrameResult, ProgressBar, frame_pool, run_jobs
-from gaft.io import atomic_write, write_json
+from gaft.io import write_json
 from gaft.records import differences
 
-MANIFEST = "manifest.csv"
-CAMERA_FILE = "camera.json"
-CAMERA_DIR = "cameras"
-RECORD_DIR = "import"
 RGB_DIR, DEPTH_DIR = "rgb", "depth"
-RECORD_FORMAT = 1
-RUNNING, DONE = "running", "done"
 
 
 @dataclass
@@ -229,22 +221,6 @@ def plan_bag(reader: object, source: BagSource, config: BagImportConfig) -> BagP
 # records -----------------------------------------------------------------------------------------------
 
 
-def record_path(root: Path, name: str) -> Path:
-    return root / RECORD_DIR / f"{name}.json"
-
-
-def read_record(path: Path) -> dict | None:
-    if not path.is_file():
-        return None
-    try:
-        record = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise BagError(f"{path}: not a readable import record ({exc}); remove it to re-import the bag") from exc
-    if not isinstance(record, dict) or record.get("format") != RECORD_FORMAT:
-        raise BagError(f"{path}: not an import record of this gaft version; remove it to re-import the bag")
-    return record
-
-
 def _prepare(root: Path, source: BagSource, config: BagImportConfig) -> dict | None:
     """The bag's existing record when it can be resumed or skipped; None when it starts afresh.
 
@@ -346,43 +322,6 @@ def _count(summary: BagSummary, result: FrameResult) -> None:
 def _describe(camera: dict) -> str:
     k = camera["K"]
     return f"{camera['width']}x{camera['height']}, fx={k[0]:g} fy={k[4]:g} cx={k[2]:g} cy={k[5]:g}"
-
-
-# the manifest ------------------------------------------------------------------------------------------
-
-
-def write_layout(root: Path) -> tuple[int, int, list[str]]:
-    """Write ``manifest.csv`` and the camera file(s) from every done import record in ``root`` (none: nothing).
-
-    One ``camera.json`` when all bags share a camera; otherwise ``cameras/<bag>.json`` each and a
-    ``camera`` column. Returns (frames, sequences, camera files written).
-    """
-    records = [r for r in (read_record(p) for p in sorted((root / RECORD_DIR).glob("*.json")))
-               if r is not None and r["status"] == DONE]
-    if not records:
-        return 0, 0, []
-    cameras = {json.dumps(r["camera"], sort_keys=True) for r in records}
-    shared = len(cameras) <= 1
-    written = []
-    if shared:
-        write_json(root / CAMERA_FILE, records[0]["camera"])
-        written.append(CAMERA_FILE)
-    elif not shared:
-        for r in records:
-            name = f"{CAMERA_DIR}/{r['name']}.json"
-            write_json(root / name, r["camera"])
-            written.append(name)
-    buffer = io.StringIO()
-    out = csv.writer(buffer, lineterminator="\n")
-    out.writerow(["rgb", "depth", "sequence", "timestamp"] + ([] if shared else ["camera"]))
-    rows = 0
-    for r in sorted(records, key=lambda r: r["name"]):
-        for _, stamp_ns, rgb, depth in sorted(r["frames"], key=lambda f: (f[1], f[0])):
-            out.writerow([rgb, depth, r["name"], stamp_text(stamp_ns)]
-                         + ([] if shared else [f"{CAMERA_DIR}/{r['name']}.json"]))
-            rows += 1
-    atomic_write(root / MANIFEST, buffer.getvalue())
-    return rows, len(records), written
 
 
 def import_bags(bags: Sequence[str | Path], out: str | Path, config: BagImportConfig,
