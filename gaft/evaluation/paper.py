@@ -149,9 +149,10 @@ def display_name(method: str, backbone: str = DINOV2) -> str:
     return name if backbone == DINOV2 else name.replace(DINOV2, backbone)
 
 
-def short_name(method: str, backbone: str = DINOV2) -> str:
-    """Figure 2's label of a method; a frozen backbone that is not DINOv2 says what it is."""
+def short_name(method: str, backbone: str = DINOV2, runless: bool = False) -> str:
+    """Figure 2's label of a method. A method evaluated without Stage 1 runs (``runless``: a frozen backbone,
+    whatever the entry is called) on a backbone that is not DINOv2 says what that backbone is."""
     name = SHORT_NAMES.get(method, method)
-    if backbone != DINOV2 and method.startswith("frozen"):
+    if backbone != DINOV2 and runless:
         name = f"{name} ({backbone})"
     return name

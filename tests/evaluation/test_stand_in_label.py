@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from gaft.evaluation.paper import display_name
+from gaft.evaluation.paper import display_name, short_name
 from gaft.evaluation.provenance import Backbone, pretrained_by_gaft
 
 
@@ -62,3 +62,11 @@ def test_an_entry_and_its_frozen_control_are_named_from_the_stage1_config(tmp_pa
     named = backbones([gaft, frozen])
     assert named["frozen_rollout"].pretrained_by_gaft == "synthetic depth"  # through the same weights' hash
     assert "a stand-in for DINOv2" in named["gaft_qkv"].text
+
+
+def test_figure_2_names_a_frozen_backbone_by_having_no_runs_not_by_its_entry_name():
+    text = "tiny ViT, random init"
+    assert short_name("frozen_rollout", text, runless=True) == "Frozen (tiny ViT, random init)"
+    assert short_name("my_frozen_baseline", text, runless=True) == "my_frozen_baseline (tiny ViT, random init)"
+    assert short_name("frozen_but_trained", text, runless=False) == "frozen_but_trained"  # it has runs
+    assert short_name("frozen_rollout", "DINOv2", runless=True) == "Frozen"  # DINOv2 needs no words

@@ -25,11 +25,14 @@ def figure2(
 ) -> bytes:
     """Figure 2 as PNG bytes: left, F2 per repetition, run and method; right, paired ΔF2 with intervals.
 
-    ``backbones`` (entry → backbone text) labels a frozen backbone that is not DINOv2 for what it is.
+    ``backbones`` (entry → backbone text) labels a frozen backbone (an entry without Stage 1 runs) that is not
+    DINOv2 for what it is.
     """
 
+    runless = {label for label, infos in evaluations.entries().items() if all(i.run == NO_RUN for i in infos)}
+
     def short(label: str) -> str:
-        return paper.short_name(label, (backbones or {}).get(label, paper.DINOV2))
+        return paper.short_name(label, (backbones or {}).get(label, paper.DINOV2), label in runless)
 
     import matplotlib
 
