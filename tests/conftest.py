@@ -11,8 +11,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 # Tests run on the CPU.
 os.environ.setdefault("CUDA_VISIBLE_DEVICES", "")
 
-# Under pytest-xdist (`make test` runs two workers) each worker takes its share of the cores, it and the
-# processes it starts: more OpenMP threads than cores only wait for each other. Set before torch is imported.
+# Under pytest-xdist (`make test`: one worker per core, up to four) each worker and the processes it starts take
+# their share of the cores, unless OMP_NUM_THREADS is set: more OpenMP threads than cores only wait for each
+# other. Set before torch is imported.
 if "PYTEST_XDIST_WORKER_COUNT" in os.environ:
     _cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     os.environ.setdefault("OMP_NUM_THREADS", str(max(1, _cpus // int(os.environ["PYTEST_XDIST_WORKER_COUNT"]))))

@@ -119,10 +119,10 @@ def test_a_feature_file_that_is_fine_still_runs(batch):
 # Starting Python and importing Lightning costs seconds; the point of each case (its exit status and its one
 # located line) is asserted per case all the same.
 BATCH = """
-import contextlib, io, json, sys, time
+import contextlib, io, json, sys
 from gaft.cli import main
 for argv in json.loads(sys.argv[1]):
-    err, out, start = io.StringIO(), io.StringIO(), time.perf_counter()
+    err, out = io.StringIO(), io.StringIO()
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):
         try:
             rc = main(argv)
@@ -131,8 +131,7 @@ for argv in json.loads(sys.argv[1]):
         except BaseException as exc:  # noqa: BLE001 - reported as a traceback
             rc = 99
             print(f"Traceback (uncaught): {type(exc).__name__}: {exc}", file=err)
-    print(json.dumps({"rc": rc, "stderr": err.getvalue(), "stdout": out.getvalue(),
-                      "seconds": round(time.perf_counter() - start, 2)}))
+    print(json.dumps({"rc": rc, "stderr": err.getvalue(), "stdout": out.getvalue()}))
 """
 
 MINI_FIT = """
