@@ -29,3 +29,22 @@ def make_traversal(root: Path, frames: int = 8, sequences: int = 4, failed: tupl
         names.append(f"f{i:03d}")
         seqs.append(f"seq{i % sequences}")
     return write_set(Path(root), pairs, NATIVE, depth_format="npy", sequences=seqs, names=names)
+
+
+def counting_export(log: str | Path):
+    """A replacement of ``GeoAnchoredAdaptation.export_adapter`` that also appends ``{"rank", "file"}`` of every
+    adapter file written to the JSON-lines file ``log`` (set it on the class in a process of its own, or with
+    a monkeypatch)."""
+    import json
+    import os
+
+    from gaft.modules.stage1 import GeoAnchoredAdaptation
+
+    export = GeoAnchoredAdaptation.export_adapter
+
+    def counted(self, path, **facts):
+        with open(log, "a") as handle:
+            handle.write(json.dumps({"rank": self.global_rank, "file": os.path.basename(path)}) + "\n")
+        return export(self, path, **facts)
+
+    return counted

@@ -47,16 +47,20 @@ def integer(low: int | None = None) -> Check:
     return check
 
 
-def integers(length: int, low: int | None = None) -> Check:
-    """A list of ``length`` integers, each passing :func:`integer` with ``low``."""
-    each = integer(low)
-
+def _list_of(length: int, each: Check, wanted: str) -> Check:
+    """A list of ``length`` values, each passing ``each`` (``wanted`` says what one must be)."""
     def check(value: Any) -> str | None:
         if isinstance(value, Sequence) and not isinstance(value, str) and len(value) == length and \
                 all(each(v) is None for v in value):
             return None
-        return f"a list of {length} values, each {each(None)}"
+        return f"a list of {length} values, each {wanted}"
     return check
+
+
+def integers(length: int, low: int | None = None) -> Check:
+    """A list of ``length`` integers, each passing :func:`integer` with ``low``."""
+    each = integer(low)
+    return _list_of(length, each, each(None))
 
 
 def number(low: float | None = None, high: float | None = None, positive: bool = False) -> Check:
@@ -96,13 +100,7 @@ def mapping(value: Any) -> str | None:
 def numbers(length: int, **bounds: Any) -> Check:
     """A list of ``length`` numbers, each passing :func:`number` with ``bounds``."""
     each = number(**bounds)
-
-    def check(value: Any) -> str | None:
-        if isinstance(value, Sequence) and not isinstance(value, str) and len(value) == length and \
-                all(each(v) is None for v in value):
-            return None
-        return f"a list of {length} values, each {each(math.nan)}"
-    return check
+    return _list_of(length, each, each(math.nan))
 
 
 class nullable:  # noqa: N801  (reads like the other checks in a schema)

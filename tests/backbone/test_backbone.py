@@ -5,6 +5,7 @@ import warnings
 
 import pytest
 import torch
+from backbone_fixtures import parse_backbone
 
 from gaft.backbone import BackboneConfig, RandomInitWarning, VisionTransformer, build_backbone, resize_pos_embed
 
@@ -109,11 +110,5 @@ def test_resize_pos_embed_keeps_cls_and_matches_reference():
 
 
 def test_config_is_a_cli_value():
-    from jsonargparse import ArgumentParser
-
-    parser = ArgumentParser()
-    parser.add_argument("--backbone", type=BackboneConfig, default=BackboneConfig())
-    args = parser.parse_args(["--backbone", "{name: tiny, depth: 1}", "--backbone.weights", "w.pth"])
-    instantiate = getattr(parser, "instantiate", None) or parser.instantiate_classes  # renamed in 4.49
-    config = instantiate(args).backbone
+    config = parse_backbone(["--backbone", "{name: tiny, depth: 1}", "--backbone.weights", "w.pth"])
     assert config == BackboneConfig(name="tiny", weights="w.pth", depth=1)

@@ -10,6 +10,7 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import pytest
 import torch
+from backbone_fixtures import parse_backbone
 
 from gaft.backbone import (
     BackboneConfig,
@@ -279,17 +280,11 @@ def test_hub_id_downloaded_by_huggingface_hub(env, payload, monkeypatch):
 
 
 def test_names_and_offline_are_command_line_values(env, payload):
-    from jsonargparse import ArgumentParser
-
     file = cached_file(env)
     file.parent.mkdir(parents=True)
     file.write_bytes(payload)
-    parser = ArgumentParser()
-    parser.add_argument("--backbone", type=BackboneConfig, default=BackboneConfig())
-    args = parser.parse_args(["--backbone.name", "tiny", "--backbone.weights", "dinov2_vits14",
-                              "--backbone.offline", "true"])
-    instantiate = getattr(parser, "instantiate", None) or parser.instantiate_classes
-    config = instantiate(args).backbone
+    config = parse_backbone(["--backbone.name", "tiny", "--backbone.weights", "dinov2_vits14",
+                             "--backbone.offline", "true"])
     assert config == BackboneConfig(name="tiny", weights="dinov2_vits14", offline=True)
     assert config.build().pos_embed_grid == (37, 37)  # from the torch hub cache, no path typed
 

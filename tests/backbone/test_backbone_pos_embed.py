@@ -8,6 +8,7 @@ import warnings
 import pytest
 import torch
 import torch.nn.functional as F
+from backbone_fixtures import parse_backbone
 from safetensors.torch import save_file
 
 from gaft.backbone import BackboneConfig, RandomInitWarning, build_backbone, pos_embed_rule, resize_pos_embed
@@ -174,14 +175,8 @@ def test_random_backbone_resizes_by_size_and_keeps_its_hash():
 
 
 def test_config_settings_are_cli_values():
-    from jsonargparse import ArgumentParser
-
-    parser = ArgumentParser()
-    parser.add_argument("--backbone", type=BackboneConfig, default=BackboneConfig())
-    args = parser.parse_args(["--backbone", "{name: tiny}", "--backbone.pos_embed_interpolation", "release",
-                              "--backbone.pos_embed_antialias", "true"])
-    instantiate = getattr(parser, "instantiate", None) or parser.instantiate_classes
-    config = instantiate(args).backbone
+    config = parse_backbone(["--backbone", "{name: tiny}", "--backbone.pos_embed_interpolation", "release",
+                             "--backbone.pos_embed_antialias", "true"])
     assert config == BackboneConfig(name="tiny", pos_embed_interpolation="release", pos_embed_antialias=True)
     with pytest.raises(SystemExit):
-        parser.parse_args(["--backbone", "{name: tiny, pos_embed_interpolation: bilinear}"])
+        parse_backbone(["--backbone", "{name: tiny, pos_embed_interpolation: bilinear}"])

@@ -38,15 +38,7 @@ CORRELATION_GAIN = 0.1  # GAFT's R–M* correlation over the frozen stand-in's, 
 
 
 @pytest.fixture(scope="module")
-def threads():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-@pytest.fixture(scope="module")
-def corpus(tmp_path_factory, threads):
+def corpus(tmp_path_factory, one_thread):
     from gaft.data.pretrain_datamodule import PretrainDataModule
 
     dm = PretrainDataModule(str(pretrain_corpus(tmp_path_factory)), batch_size=8, size=SIZE, patch=PATCH,
@@ -56,7 +48,7 @@ def corpus(tmp_path_factory, threads):
 
 
 @pytest.fixture(scope="module")
-def traversal(tmp_path_factory, threads):
+def traversal(tmp_path_factory, one_thread):
     """The benchmark's tiny traversal set with M* at SIZE, read once: (train items, held-out items)."""
     from gaft.data.forent_datamodule import ForEntDataModule
     from gaft.priors.variants import Proximity

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
-from stage1_fixtures import make_traversal
+from stage1_fixtures import counting_export, make_traversal
 from synth_fixtures import tiny_dataset
 
 from gaft.backbone import BackboneConfig
@@ -175,17 +175,11 @@ def test_slurm_environment_is_detected_and_gives_the_ranks(monkeypatch):
 
 
 _COUNTING_FIT = """
-import json, os, sys
+import os, sys
+from stage1_fixtures import counting_export
 from gaft.modules.stage1 import GeoAnchoredAdaptation
 
-export = GeoAnchoredAdaptation.export_adapter
-
-def counted(self, path, **facts):
-    with open(os.environ["EXPORT_LOG"], "a") as handle:
-        handle.write(json.dumps({"rank": self.global_rank, "file": os.path.basename(path)}) + "\\n")
-    return export(self, path, **facts)
-
-GeoAnchoredAdaptation.export_adapter = counted
+GeoAnchoredAdaptation.export_adapter = counting_export(os.environ["EXPORT_LOG"])
 from gaft.cli import main
 
 sys.exit(main(sys.argv[1:]))
@@ -218,7 +212,7 @@ def test_two_nodes_through_slurm_ranks_write_the_adapter_once_and_match_one_proc
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
         port = str(probe.getsockname()[1])
-    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), str(REPO / "tests")]), "OMP_NUM_THREADS": "1"}
     # one task per "node", as `srun --nodes 2 --ntasks-per-node 1` starts them: gloo over the loopback
     nodes = [subprocess.Popen([*base, "--data.batch_size", "2", "--trainer.num_nodes", "2", "--trainer.devices", "1",
                                "--trainer.strategy", "ddp", "--trainer.logger.init_args.name", "nodes"],
@@ -230,20 +224,13 @@ def test_two_nodes_through_slurm_ranks_write_the_adapter_once_and_match_one_proc
     from gaft.cli import main
     from gaft.modules.stage1 import GeoAnchoredAdaptation
 
-    export, written = GeoAnchoredAdaptation.export_adapter, []
-
-    def counted(self, path, **facts):
-        written.append({"rank": self.global_rank, "file": os.path.basename(path)})
-        return export(self, path, **facts)
-
     with pytest.MonkeyPatch.context() as mp:
         mp.chdir(tmp_path)
         mp.setattr(sys, "argv", ["gaft"])
-        mp.setattr(GeoAnchoredAdaptation, "export_adapter", counted)
+        mp.setattr(GeoAnchoredAdaptation, "export_adapter", counting_export(tmp_path / "one.jsonl"))
         assert main([*base[2:], "--data.batch_size", "4", "--trainer.logger.init_args.name", "one"]) == 0
     outputs = [node.communicate(timeout=300)[0] for node in nodes]
     assert [node.returncode for node in nodes] == [0, 0], outputs[0][-3000:] + outputs[1][-3000:]
-    (tmp_path / "one.jsonl").write_text("".join(json.dumps(line) + "\n" for line in written))
 
     exports = {name: [json.loads(line) for line in (tmp_path / f"{name}.jsonl").read_text().splitlines()]
                for name in ("nodes", "one")}
